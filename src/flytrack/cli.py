@@ -1,0 +1,148 @@
+"""The ``flytrack`` command line: a thin click group whose commands import their workers lazily.
+
+Every :class:`~flytrack.errors.FlytrackError` (and a bad option) becomes one line on stderr
+and exit code 2; nothing a user has is overwritten unless ``--overwrite`` is given.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .errors import FlytrackError
+
+
+class _Group(click.Group):
+    """A click group that turns flytrack's errors into one line and exit code 2."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except FlytrackError as exc:
+            click.echo(f"flytrack: error: {exc}", err=True)
+            sys.exit(2)
+        except OSError as exc:
+            where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+            click.echo(f"flytrack: error: {where}{exc.strerror or exc}", err=True)
+            sys.exit(2)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="flytrack")
+def cli():
+    """Automated 3D tracking of insect body and wing motion from multi-camera video."""
+
+
+@cli.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--scenario", type=click.Choice(["voluntary", "escape"]), default="voluntary",
+              show_default=True, help="Kind of take-off.")
+@click.option("--frames", type=click.IntRange(1, 100000), default=300, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
+@click.option("--fps", type=click.FloatRange(min=1.0), default=6000.0, show_default=True)
+@click.option("--cameras", type=click.IntRange(2, 4), default=3, show_default=True)
+@click.option("--size", type=click.IntRange(32, 4096), default=512, show_default=True,
+              help="Image width and height in pixels.")
+@click.option("--noise", type=click.FloatRange(0.0, 0.5), default=0.012, show_default=True,
+              help="Sensor noise (standard deviation, fraction of white at the background).")
+@click.option("--blur/--no-blur", default=True, show_default=True,
+              help="Motion blur over the 50 us shutter.")
+@click.option("--defocus/--no-defocus", default=True, show_default=True,
+              help="Defocus as the fly leaves the focal plane.")
+@click.option("--fly-px", type=click.FloatRange(min=5.0), default=90.0, show_default=True,
+              help="Length of the fly in the images, pixels.")
+@click.option("--scale", "shape_scale", type=click.FloatRange(min=0.1), default=1.0,
+              show_default=True, help="Size of the fly relative to the default female.")
+@click.option("--masks/--no-masks", default=True, show_default=True,
+              help="Write the truth masks (truth_masks.h5).")
+@click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
+def synth(out, scenario, frames, seed, fps, cameras, size, noise, blur, defocus, fly_px,
+          shape_scale, masks, overwrite):
+    """Write a synthetic recording with ground truth into folder OUT."""
+    from tqdm import tqdm
+
+    from .synth import SynthConfig, synthesize
+
+    cfg = SynthConfig(scenario=scenario, frames=frames, seed=seed, fps=fps, cameras=cameras,
+                      size=size, noise=noise, motion_blur=blur, defocus=defocus, fly_px=fly_px,
+                      shape_scale=shape_scale, masks=masks)
+    with tqdm(total=frames, unit="frame", desc="synth", disable=None, leave=False) as bar:
+        path = synthesize(out, cfg, overwrite=overwrite, progress=bar.update)
+    click.echo(f"wrote {frames} frames x {cameras} cameras ({scenario}, seed {seed}) to {path}")
+
+
+@cli.command()
+@click.argument("recording", type=click.Path(path_type=Path))
+def info(recording):
+    """Check a recording and print what it holds."""
+    from .io import load_recording
+
+    rec = load_recording(recording)
+    click.echo(f"{rec.path}: {rec.n_frames} frames at {rec.fps:g} frames/s, "
+               f"{len(rec.cameras)} cameras, pixel origin {rec.pixel_origin}")
+    for cam, src, bg in zip(rec.cameras, rec.frames, rec.background_files, strict=True):
+        click.echo(f"  {cam!r} frames {src.shape[1]}x{src.shape[0]} {src.dtype}"
+                   f"{'' if bg is None else ', background ' + bg.name}")
+    if rec.init_points is not None:
+        from .camera import triangulate
+
+        names = list(rec.init_points)
+        import numpy as np
+
+        px = np.stack([rec.init_points[n] for n in names], axis=1)
+        _, err = triangulate(rec.cameras, px)
+        for n, e in zip(names, err, strict=True):
+            click.echo(f"  init point {n}: reprojection error {e:.2f} px")
+
+
+@cli.command()
+@click.argument("recording", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
+              help="PNG file to write.")
+@click.option("--frames", "frame_list", default="0", show_default=True,
+              help="Comma-separated frame indices, one row each.")
+@click.option("--tile", type=click.IntRange(64, 2048), default=256, show_default=True,
+              help="Width of each view in the sheet, pixels.")
+@click.option("--overwrite", is_flag=True, help="Replace the PNG if it exists.")
+def sheet(recording, output, frame_list, tile, overwrite):
+    """Write a contact sheet of every camera's view at a few frames."""
+    from .errors import InputError, OutputExistsError
+    from .io import load_recording
+    from .plot import write_contact_sheet
+
+    try:
+        frames = [int(f) for f in frame_list.split(",") if f.strip()]
+    except ValueError:
+        raise InputError(f"--frames: expected comma-separated whole numbers, got "
+                         f"{frame_list!r}") from None
+    if output.exists() and not overwrite:
+        raise OutputExistsError(f"{output}: already exists (pass --overwrite to replace it)")
+    rec = load_recording(recording)
+    bad = [f for f in frames if not 0 <= f < rec.n_frames]
+    if bad or not frames:
+        raise InputError(f"--frames: expected indices from 0 to {rec.n_frames - 1}, got "
+                         f"{frame_list!r}")
+    write_contact_sheet(rec, frames, output, tile=tile)
+    click.echo(f"wrote {output}")
+
+
+def main(argv=None):
+    """Entry point of the console script."""
+    try:
+        cli.main(args=argv, prog_name="flytrack", standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("flytrack: aborted", err=True)
+        sys.exit(130)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(2)
+    except SystemExit:
+        raise
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,429 @@
+"""Recordings on disk: ``recording.toml``, frames per camera, backgrounds, init points.
+
+The format is DESIGN.md's. Loading validates everything that can be checked without
+reading every frame (keys, files, camera and frame counts, the first frame of each camera);
+frames are then read lazily, by index. Writing helpers never leave a partial file: they
+write to a temporary name beside the target and rename it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import glob
+import os
+import shutil
+import tempfile
+import tomllib
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .camera import (
+    Camera,
+    pixel_origin_matrix,
+    read_calibration,
+    read_calibration_toml,
+    read_dlt_csv,
+)
+from .errors import OutputExistsError, RecordingError
+from .model import LANDMARKS
+
+__all__ = [
+    "FrameSource",
+    "ImageSequence",
+    "MultiPageTiff",
+    "Recording",
+    "atomic_path",
+    "load_recording",
+    "open_frames",
+    "prepare_output_dir",
+    "read_image",
+    "read_init_points",
+]
+
+IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg", ".pgm"}
+TIFF_SUFFIXES = {".tif", ".tiff"}
+
+
+# -- atomic output -----------------------------------------------------------------------------
+@contextlib.contextmanager
+def atomic_path(path: str | Path, *, directory: bool = False) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it onto ``path`` when the block ends.
+
+    On an exception the temporary file or folder is removed and ``path`` is untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if directory:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    else:
+        fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix,
+                                    dir=path.parent)
+        os.close(fd)
+        tmp = Path(name)
+    try:
+        yield tmp
+        if directory and path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    except BaseException:
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
+        raise
+
+
+def prepare_output_dir(path: str | Path, *, overwrite: bool) -> Path:
+    """Check that an output folder may be written: absent, or ``overwrite`` given."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise OutputExistsError(
+            f"{path}: already exists; expected a new output path (pass --overwrite to replace it)"
+        )
+    if path.exists() and not path.is_dir():
+        raise OutputExistsError(f"{path}: expected a folder for the output, got a file")
+    return path
+
+
+# -- frames ------------------------------------------------------------------------------------
+def read_image(path: str | Path) -> np.ndarray:
+    """Read one grayscale 8- or 16-bit image, native dtype, (H, W)."""
+    path = Path(path)
+    if path.suffix.lower() in TIFF_SUFFIXES:
+        import tifffile
+
+        try:
+            img = tifffile.imread(path)
+        except Exception as exc:  # tifffile raises many types for a broken file
+            raise RecordingError(f"{path}: cannot read image ({exc})") from None
+    else:
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise RecordingError(f"{path}: cannot read image (missing, empty or not an image)")
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        chans = img[..., :3]
+        if np.all(chans == chans[..., :1]):
+            img = np.ascontiguousarray(img[..., 0])
+        else:
+            raise RecordingError(
+                f"{path}: expected a grayscale frame, got a colour image of shape {img.shape}"
+            )
+    if img.ndim != 2:
+        raise RecordingError(f"{path}: expected a 2-D grayscale frame, got shape {img.shape}")
+    if img.dtype not in (np.uint8, np.uint16):
+        raise RecordingError(f"{path}: expected an 8- or 16-bit frame, got dtype {img.dtype}")
+    return img
+
+
+class FrameSource:
+    """Lazy, random-access frames of one camera: ``len(src)``, ``src[k]`` (native dtype)."""
+
+    path: Path
+    shape: tuple[int, int]
+    dtype: np.dtype
+
+    def __len__(self) -> int:
+        raise NotImplementedError
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        raise NotImplementedError
+
+    @property
+    def max_value(self) -> float:
+        """The value of full white for this source's dtype."""
+        return float(np.iinfo(self.dtype).max)
+
+    def read_float(self, index: int) -> np.ndarray:
+        """Frame ``index`` as float32 in [0, 1]."""
+        return self[index].astype(np.float32) * np.float32(1.0 / self.max_value)
+
+    def _check_index(self, index: int) -> int:
+        n = len(self)
+        if not -n <= index < n:
+            raise RecordingError(f"{self.path}: frame {index} out of range (0..{n - 1})")
+        return index % n
+
+
+class ImageSequence(FrameSource):
+    """One image file per frame (PNG, TIFF, ...), in sorted order."""
+
+    def __init__(self, files: Sequence[Path], pattern: str):
+        self.files = list(files)
+        self.path = Path(pattern)
+        first = read_image(self.files[0])
+        self.shape = first.shape
+        self.dtype = first.dtype
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        path = self.files[self._check_index(index)]
+        img = read_image(path)
+        if img.shape != self.shape or img.dtype != self.dtype:
+            raise RecordingError(
+                f"{path}: expected a {self.shape[1]}x{self.shape[0]} {self.dtype} frame like "
+                f"the first, got {img.shape[1] if img.ndim > 1 else '?'}x{img.shape[0]} "
+                f"{img.dtype}"
+            )
+        return img
+
+
+class MultiPageTiff(FrameSource):
+    """All frames of a camera in one multi-page TIFF."""
+
+    def __init__(self, path: Path):
+        import tifffile
+
+        self.path = path
+        try:
+            self._tif = tifffile.TiffFile(path)
+            self._n = len(self._tif.pages)
+            first = self._tif.pages[0].asarray()
+        except Exception as exc:
+            raise RecordingError(f"{path}: cannot read TIFF ({exc})") from None
+        if first.ndim != 2 or first.dtype not in (np.uint8, np.uint16):
+            raise RecordingError(
+                f"{path}: expected 8- or 16-bit grayscale pages, got shape {first.shape} "
+                f"dtype {first.dtype}"
+            )
+        self.shape = first.shape
+        self.dtype = first.dtype
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        return self._tif.pages[self._check_index(index)].asarray()
+
+
+def open_frames(spec: str, base: Path, *, context: str) -> FrameSource:
+    """Open a camera's frames from a glob (sorted) or a single file, relative to ``base``."""
+    pattern = str(base / spec)
+    if any(ch in spec for ch in "*?["):
+        files = sorted(Path(f) for f in glob.glob(pattern))
+        files = [f for f in files if f.suffix.lower() in IMAGE_SUFFIXES]
+        if not files:
+            folder = Path(pattern).parent
+            why = "folder does not exist" if not folder.is_dir() else "no image matches"
+            raise RecordingError(f"{context}: frames {spec!r}: {why} ({folder})")
+        return ImageSequence(files, pattern)
+    path = base / spec
+    if not path.exists():
+        raise RecordingError(f"{context}: frames {spec!r}: no such file or folder ({path})")
+    if path.is_dir():
+        return open_frames(str(Path(spec) / "*"), base, context=context)
+    if path.suffix.lower() in TIFF_SUFFIXES:
+        return MultiPageTiff(path)
+    raise RecordingError(
+        f"{context}: frames {spec!r}: expected an image glob or a multi-page TIFF, "
+        f"got a {path.suffix or 'suffix-less'} file"
+    )
+
+
+# -- init points -------------------------------------------------------------------------------
+def read_init_points(path: str | Path, camera_names: Sequence[str], *,
+                     heights: Sequence[int] | None = None,
+                     pixel_origin: str = "top-left") -> dict[str, np.ndarray]:
+    """Read init_points.csv (``point,camera,u,v``) -> point -> (n_cameras, 2), NaN if absent."""
+    path = Path(path)
+    names = list(camera_names)
+    out = {p: np.full((len(names), 2), np.nan) for p in LANDMARKS}
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.reader(fh))
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read init points ({exc.strerror})") from None
+    if not rows or [c.strip() for c in rows[0]] != ["point", "camera", "u", "v"]:
+        raise RecordingError(
+            f"{path}: expected header 'point,camera,u,v', got {','.join(rows[0]) if rows else ''!r}"
+        )
+    for lineno, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != 4:
+            raise RecordingError(f"{path}: line {lineno}: expected 4 fields, got {len(row)}")
+        point, cam, u, v = (c.strip() for c in row)
+        if point not in out:
+            raise RecordingError(
+                f"{path}: line {lineno}: unknown point {point!r}; expected one of {LANDMARKS}"
+            )
+        if cam not in names:
+            raise RecordingError(
+                f"{path}: line {lineno}: unknown camera {cam!r}; expected one of {names}"
+            )
+        try:
+            uv = np.array([float(u), float(v)])
+        except ValueError:
+            raise RecordingError(
+                f"{path}: line {lineno}: expected numbers for u and v, got {u!r}, {v!r}"
+            ) from None
+        i = names.index(cam)
+        if pixel_origin != "top-left":
+            F = pixel_origin_matrix(pixel_origin, heights[i])
+            uv = (F @ np.append(uv, 1.0))[:2]
+        out[point][i] = uv
+    return out
+
+
+# -- recording ---------------------------------------------------------------------------------
+_TOP_KEYS = {"fps", "calibration", "init_points", "up", "first_frame", "pixel_origin", "cameras"}
+_CAMERA_KEYS = {"name", "frames", "background"}
+
+
+@dataclass
+class Recording:
+    """A multi-camera recording: calibrated cameras, lazy frames, backgrounds, init points."""
+
+    path: Path
+    fps: float
+    cameras: list[Camera]
+    frames: list[FrameSource]
+    background_files: list[Path | None]
+    init_points: dict[str, np.ndarray] | None = None
+    up: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    first_frame: int = 0
+    pixel_origin: str = "top-left"
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frames[0])
+
+    @property
+    def camera_names(self) -> list[str]:
+        return [c.name for c in self.cameras]
+
+    def frame(self, camera: int, index: int) -> np.ndarray:
+        """Frame ``index`` of camera ``camera`` as float32 in [0, 1]."""
+        return self.frames[camera].read_float(index)
+
+    def background(self, camera: int) -> np.ndarray | None:
+        """The camera's background image as float32 in [0, 1], or None when not given."""
+        path = self.background_files[camera]
+        if path is None:
+            return None
+        img = read_image(path)
+        src = self.frames[camera]
+        if img.shape != src.shape:
+            raise RecordingError(
+                f"{path}: expected a background of the frames' size {src.shape[1]}x"
+                f"{src.shape[0]}, got {img.shape[1]}x{img.shape[0]}"
+            )
+        return img.astype(np.float32) / np.float32(np.iinfo(img.dtype).max)
+
+
+def _toml_error(path: Path, msg: str) -> RecordingError:
+    return RecordingError(f"{path}: {msg}")
+
+
+def load_recording(path: str | Path) -> Recording:
+    """Load a recording from its ``recording.toml`` (or the folder that holds it)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "recording.toml"
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise RecordingError(f"{path}: no such recording file") from None
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise RecordingError(f"{path}: not valid TOML ({exc})") from None
+    base = path.parent
+    unknown = sorted(set(doc) - _TOP_KEYS)
+    if unknown:
+        raise _toml_error(path, f"unknown key {unknown[0]!r}; expected keys {sorted(_TOP_KEYS)}")
+    for key in ("fps", "calibration", "cameras"):
+        if key not in doc:
+            raise _toml_error(path, f"missing required key {key!r}")
+    fps = doc["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, int | float) or not fps > 0:
+        raise _toml_error(path, f"expected 'fps' a positive number, got {fps!r}")
+    origin = doc.get("pixel_origin", "top-left")
+    if origin not in ("top-left", "bottom-left"):
+        raise _toml_error(
+            path, f"expected 'pixel_origin' 'top-left' or 'bottom-left', got {origin!r}"
+        )
+    up = np.asarray(doc.get("up", [0.0, 0.0, 1.0]), dtype=float)
+    if up.shape != (3,) or not np.linalg.norm(up) > 0:
+        raise _toml_error(path, f"expected 'up' three numbers not all zero, got {doc.get('up')!r}")
+    first = doc.get("first_frame", 0)
+    if isinstance(first, bool) or not isinstance(first, int) or first < 0:
+        raise _toml_error(path, f"expected 'first_frame' a whole number >= 0, got {first!r}")
+    cams = doc["cameras"]
+    if not isinstance(cams, list) or not cams:
+        raise _toml_error(path, "expected one or more [[cameras]] tables, got none")
+    names, sources, backgrounds = [], [], []
+    for i, cam in enumerate(cams, start=1):
+        if not isinstance(cam, dict):
+            raise _toml_error(path, f"camera {i}: expected a [[cameras]] table, got {cam!r}")
+        bad = sorted(set(cam) - _CAMERA_KEYS)
+        if bad:
+            raise _toml_error(
+                path, f"camera {i}: unknown key {bad[0]!r}; expected keys {sorted(_CAMERA_KEYS)}"
+            )
+        if "frames" not in cam:
+            raise _toml_error(path, f"camera {i}: missing required key 'frames'")
+        name = str(cam.get("name", f"cam{i}"))
+        if name in names:
+            raise _toml_error(path, f"camera {i}: duplicate camera name {name!r}")
+        names.append(name)
+        sources.append(open_frames(str(cam["frames"]), base, context=f"{path} camera {name!r}"))
+        bg = cam.get("background")
+        if bg is not None:
+            bgp = base / bg
+            if not bgp.is_file():
+                raise _toml_error(path, f"camera {name!r}: background {bg!r} does not exist")
+            backgrounds.append(bgp)
+        else:
+            backgrounds.append(None)
+    counts = [len(s) for s in sources]
+    if len(set(counts)) != 1:
+        detail = ", ".join(f"{n}: {c}" for n, c in zip(names, counts, strict=True))
+        raise _toml_error(path, f"expected the same number of frames in every camera, got {detail}")
+    if first >= counts[0]:
+        raise _toml_error(path, f"first_frame {first} is past the last frame ({counts[0] - 1})")
+    sizes = [(s.shape[1], s.shape[0]) for s in sources]
+    calib_path = base / str(doc["calibration"])
+    cameras = _read_cameras(calib_path, sizes, names, origin, context=path)
+    init = None
+    if doc.get("init_points") is not None:
+        ip = base / str(doc["init_points"])
+        init = read_init_points(ip, names, heights=[h for _, h in sizes], pixel_origin=origin)
+    return Recording(path=path, fps=float(fps), cameras=cameras, frames=sources,
+                     background_files=backgrounds, init_points=init, up=up / np.linalg.norm(up),
+                     first_frame=first, pixel_origin=origin)
+
+
+def _read_cameras(calib_path: Path, sizes, names, origin, *, context: Path) -> list[Camera]:
+    """Cameras of a recording from its DLT CSV or calibration.toml, checked against it."""
+    if calib_path.suffix.lower() == ".toml":
+        found = read_calibration_toml(calib_path)
+    else:
+        found = read_dlt_csv(calib_path)
+    if len(found) != len(names):
+        raise RecordingError(
+            f"{context}: {calib_path.name} has {len(found)} cameras but recording.toml lists "
+            f"{len(names)}"
+        )
+    if calib_path.suffix.lower() != ".toml":
+        return read_calibration(calib_path, sizes=sizes, names=names, pixel_origin=origin)
+    if origin != "top-left":
+        raise RecordingError(
+            f"{context}: pixel_origin {origin!r} applies to DLT files; {calib_path.name} is "
+            "flytrack's own calibration, always top-left"
+        )
+    out = []
+    for cam, (w, h), name in zip(found, sizes, names, strict=True):
+        if (cam.width, cam.height) != (w, h):
+            raise RecordingError(
+                f"{context}: camera {name!r}: {calib_path.name} is for {cam.width}x{cam.height} "
+                f"images, its frames are {w}x{h}"
+            )
+        out.append(Camera(cam.K, cam.R, cam.t, w, h, name))
+    return out

@@ -1,0 +1,416 @@
+"""The generative fly model: B-spline body, head and wings on a quaternion kinematic chain.
+
+As the paper's "Geometric model" (Fig. 3): the body (thorax + abdomen) is a width profile
+``R(u)`` revolved about a centreline ``C(u)`` that lies in the body's x-z plane (a cubic
+B-spline with five control points), with an elliptical cross-section 20 % wider laterally
+than dorso-ventrally; the head is built the same way about the x axis; each wing is a
+closed planar cubic B-spline with 20 control points. The wings hang on spherical joints
+at ``T_bw`` (Eqs. 5-6): ``X' = Rb (Rw X + T_bw) + T``.
+
+Frames (DESIGN.md): body x forward, y right, z down, origin at the body's centre, which
+flytrack takes as the midpoint of the head tip and the tail tip. Wing frames: chord along
++x (leading edge), span along +y for the right wing and -y for the left, hinge at 0.
+
+State ``p = [T (3), Qb (4), Qlw (4), Qrw (4)]``, quaternions scalar-last ``[x, y, z, w]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+
+import numpy as np
+from scipy.interpolate import BSpline
+from scipy.spatial.transform import Rotation
+
+from .errors import InputError
+
+__all__ = [
+    "PARTS",
+    "STATE_SIZE",
+    "FlyModel",
+    "FlyShape",
+    "PartGeometry",
+    "identity_state",
+    "split_state",
+    "make_state",
+    "normalize_state",
+]
+
+STATE_SIZE = 15
+PARTS = ("body", "head", "left_wing", "right_wing")
+WING_SIDES = {"left_wing": -1.0, "right_wing": 1.0}
+
+
+# -- state helpers -----------------------------------------------------------------------------
+def check_state(p, name: str = "pose") -> np.ndarray:
+    """Validate a state of shape (..., 15) and return it as a float array."""
+    arr = np.asarray(p, dtype=float)
+    if arr.shape[-1:] != (STATE_SIZE,):
+        raise InputError(f"Expected {name} with shape (..., 15), got shape {arr.shape}")
+    return arr
+
+
+def split_state(p) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``p (..., 15) -> T (..., 3), Qb, Qlw, Qrw (..., 4)``."""
+    p = check_state(p)
+    return p[..., 0:3], p[..., 3:7], p[..., 7:11], p[..., 11:15]
+
+
+def make_state(T, qb, qlw, qrw) -> np.ndarray:
+    """Concatenate translation and three scalar-last quaternions into a state (..., 15)."""
+    return np.concatenate(
+        [np.asarray(T, float), np.asarray(qb, float), np.asarray(qlw, float),
+         np.asarray(qrw, float)],
+        axis=-1,
+    )
+
+
+def identity_state() -> np.ndarray:
+    """The state with the body at the origin and every rotation the identity."""
+    q = [0.0, 0.0, 0.0, 1.0]
+    return make_state([0.0, 0.0, 0.0], q, q, q)
+
+
+def normalize_state(p) -> np.ndarray:
+    """Constraint ``w1`` of the paper: every quaternion to unit length, scalar >= 0."""
+    p = check_state(p).copy()
+    for s in (slice(3, 7), slice(7, 11), slice(11, 15)):
+        q = p[..., s]
+        q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        q = np.where(q[..., 3:4] < 0, -q, q)
+        p[..., s] = q
+    return p
+
+
+def rotations(q) -> Rotation:
+    """A scipy Rotation of quaternions of any leading shape (flattened)."""
+    q = np.asarray(q, dtype=float)
+    return Rotation.from_quat(q.reshape(-1, 4))
+
+
+def rotation_matrices(q) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of scalar-last quaternions (..., 4) (Eq. 4)."""
+    q = np.asarray(q, dtype=float)
+    return rotations(q).as_matrix().reshape(q.shape[:-1] + (3, 3))
+
+
+# -- the shape ---------------------------------------------------------------------------------
+def _default_wing_outline() -> np.ndarray:
+    """20 control points (chord x, span y) of a right Drosophila wing, hinge at 0, mm."""
+    tau = np.linspace(0.0, 2.0 * np.pi, 20, endpoint=False) + np.pi / 20
+    span = 2.40
+    s = 0.5 * span * (1.0 - np.cos(tau))  # hinge (tau=0) to tip (tau=pi) and back
+    base = (s / span) ** 0.45
+    # leading edge (sin > 0) is straighter and closer to the span axis than the trailing edge
+    half = np.where(np.sin(tau) > 0, 0.40, 0.85) * base
+    x = half * np.sin(tau)
+    return np.column_stack([x, s])
+
+
+@dataclass(frozen=True)
+class FlyShape:
+    """Shape parameters of the fly model, in millimetres in the body frame.
+
+    The defaults describe a female *Drosophila melanogaster*: total length (head tip to
+    abdomen tip) 2.5 mm, body width about 1.0 mm, head width about 0.7 mm, wing length
+    (hinge to tip) 2.4 mm with a maximum chord near 0.95 mm (wing area 1.6 mm^2),
+    hinges on the dorsal thorax. These are rounded typical values for 3-day-old females
+    reported in the flight literature (e.g. Lehmann & Dickinson 1997; Fry et al. 2005);
+    they are a starting point that initialization refines to the animal, not a
+    measurement of the paper's mesh, which is not public.
+
+    Parameters
+    ----------
+    centerline : (5, 2)
+        Control points (x, z) of the body centreline ``C(u)``, tail (u = 0) to the front
+        of the thorax (u = 1).
+    body_radius : (K,)
+        Control values of the dorso-ventral radius profile ``R(u)`` along the centreline.
+    lateral_ratio : float
+        Lateral / dorso-ventral radius of the elliptical cross-section (1.2 in the paper).
+    head_start, head_length : float
+        x of the back of the head and its length along the body x axis.
+    head_z : float
+        z of the head's axis.
+    head_radius : (K,)
+        Control values of the head's radius profile ``R_h(u)``.
+    wing_outline : (20, 2)
+        Control points (chord x, span y) of the right wing's closed outline in its frame.
+    hinge : (3,)
+        ``T_bw`` of the right wing; the left hinge is its mirror image in y.
+    """
+
+    centerline: tuple = ((-1.25, 0.04), (-0.70, 0.02), (-0.15, -0.04), (0.35, -0.05),
+                         (0.75, -0.02))
+    body_radius: tuple = (0.0, 0.20, 0.36, 0.41, 0.38, 0.40, 0.36, 0.0)
+    lateral_ratio: float = 1.2
+    head_start: float = 0.62
+    head_length: float = 0.63
+    head_z: float = -0.04
+    head_radius: tuple = (0.0, 0.24, 0.31, 0.29, 0.20, 0.0)
+    wing_outline: tuple = field(default_factory=lambda: tuple(map(tuple, _default_wing_outline())))
+    hinge: tuple = (0.30, 0.28, -0.27)
+
+    def __post_init__(self):
+        checks = {
+            "centerline": (np.asarray(self.centerline, float), (5, 2)),
+            "wing_outline": (np.asarray(self.wing_outline, float), (20, 2)),
+            "hinge": (np.asarray(self.hinge, float), (3,)),
+        }
+        for name, (arr, shape) in checks.items():
+            if arr.shape != shape:
+                raise InputError(f"Expected FlyShape.{name} with shape {shape}, got {arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                raise InputError(f"Expected finite FlyShape.{name}, got {arr.tolist()}")
+        for name in ("body_radius", "head_radius"):
+            arr = np.asarray(getattr(self, name), float)
+            if arr.ndim != 1 or arr.size < 4 or np.any(arr < 0) or not np.all(np.isfinite(arr)):
+                raise InputError(
+                    f"Expected FlyShape.{name} at least 4 finite radii >= 0, got {arr.tolist()}"
+                )
+        cx = np.asarray(self.centerline, float)[:, 0]
+        if np.any(np.diff(cx) <= 0):
+            raise InputError(
+                f"Expected FlyShape.centerline x increasing from tail to thorax, got {cx.tolist()}"
+            )
+        if self.head_length <= 0 or self.lateral_ratio <= 0:
+            raise InputError(
+                f"Expected positive head_length and lateral_ratio, got {self.head_length} and "
+                f"{self.lateral_ratio}"
+            )
+        # store as tuples of floats so the dataclass stays hashable and comparable
+        for name in ("centerline", "wing_outline"):
+            object.__setattr__(
+                self, name, tuple(tuple(float(v) for v in r) for r in getattr(self, name))
+            )
+        for name in ("body_radius", "head_radius", "hinge"):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
+
+    # -- derived ------------------------------------------------------------------------
+    @property
+    def tail(self) -> np.ndarray:
+        """Body-frame position of the abdomen tip."""
+        x, z = self.centerline[0]
+        return np.array([x, 0.0, z])
+
+    @property
+    def head_tip(self) -> np.ndarray:
+        """Body-frame position of the front of the head."""
+        return np.array([self.head_start + self.head_length, 0.0, self.head_z])
+
+    @property
+    def length(self) -> float:
+        """Body length, head tip to abdomen tip (mm)."""
+        return float(np.linalg.norm(self.head_tip - self.tail))
+
+    @property
+    def wing_length(self) -> float:
+        """Hinge-to-tip span of the wing outline (mm)."""
+        return float(np.asarray(self.wing_outline)[:, 1].max())
+
+    def hinge_position(self, side: str) -> np.ndarray:
+        """``T_bw`` of ``"left_wing"`` or ``"right_wing"`` in the body frame."""
+        h = np.array(self.hinge)
+        h[1] *= WING_SIDES[side]
+        return h
+
+    def wing_tip(self, side: str) -> np.ndarray:
+        """Wing-frame position of the wing tip (the farthest point along the span)."""
+        return np.array([0.0, WING_SIDES[side] * self.wing_length, 0.0])
+
+    def scaled(self, factor: float) -> FlyShape:
+        """The same shape with every length multiplied by ``factor``."""
+        if not factor > 0:
+            raise InputError(f"Expected a positive scale factor, got {factor!r}")
+        f = float(factor)
+        return replace(
+            self,
+            centerline=tuple((x * f, z * f) for x, z in self.centerline),
+            body_radius=tuple(r * f for r in self.body_radius),
+            head_start=self.head_start * f,
+            head_length=self.head_length * f,
+            head_z=self.head_z * f,
+            head_radius=tuple(r * f for r in self.head_radius),
+            wing_outline=tuple((x * f, y * f) for x, y in self.wing_outline),
+            hinge=tuple(h * f for h in self.hinge),
+        )
+
+    def centered(self) -> FlyShape:
+        """The same shape shifted along x (and z) so the head-tail midpoint is the origin."""
+        mid = 0.5 * (self.head_tip + self.tail)
+        dx, dz = float(mid[0]), float(mid[2])
+        return replace(
+            self,
+            centerline=tuple((x - dx, z - dz) for x, z in self.centerline),
+            head_start=self.head_start - dx,
+            head_z=self.head_z - dz,
+            hinge=(self.hinge[0] - dx, self.hinge[1], self.hinge[2] - dz),
+        )
+
+
+# -- B-spline primitives -----------------------------------------------------------------------
+def _clamped_spline(ctrl: np.ndarray, degree: int = 3) -> BSpline:
+    ctrl = np.asarray(ctrl, dtype=float)
+    n = len(ctrl)
+    k = min(degree, n - 1)
+    inner = np.linspace(0.0, 1.0, n - k + 1)
+    t = np.concatenate([np.zeros(k), inner, np.ones(k)])
+    return BSpline(t, ctrl, k)
+
+
+def _periodic_spline(ctrl: np.ndarray, degree: int = 3) -> BSpline:
+    """Closed uniform B-spline through the periodic control polygon, u in [0, 1)."""
+    ctrl = np.asarray(ctrl, dtype=float)
+    n = len(ctrl)
+    c = np.concatenate([ctrl, ctrl[:degree]])
+    t = (np.arange(n + 2 * degree + 1) - degree) / n
+    return BSpline(t, c, degree, extrapolate="periodic")
+
+
+@dataclass(frozen=True)
+class PartGeometry:
+    """Sampled surface of one model part in its own frame.
+
+    ``rings`` (n_u, n_v, 3) are cross-sections (for a wing, n_u = 1 and the ring is the
+    outline); ``points`` are all surface points (n_u * n_v, 3) and ``triangles`` index them.
+    """
+
+    name: str
+    rings: np.ndarray
+    points: np.ndarray
+    triangles: np.ndarray
+    closed_outline: bool
+
+
+def _revolve(center: np.ndarray, tangent: np.ndarray, radius: np.ndarray, lateral: float,
+             n_v: int) -> np.ndarray:
+    """Rings (n_u, n_v, 3) of an elliptical tube about a centreline in the x-z plane."""
+    tan = tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
+    # normal in the x-z plane, pointing down (+z) when the centreline runs along +x
+    normal = np.column_stack([-tan[:, 2], np.zeros(len(tan)), tan[:, 0]])
+    binormal = np.array([0.0, 1.0, 0.0])
+    phi = np.linspace(0.0, 2.0 * np.pi, n_v, endpoint=False)
+    c, s = np.cos(phi), np.sin(phi)
+    r = np.clip(radius, 0.0, None)[:, None, None]
+    return center[:, None, :] + r * (
+        c[None, :, None] * normal[:, None, :] + lateral * s[None, :, None] * binormal
+    )
+
+
+def _tube_triangles(n_u: int, n_v: int) -> np.ndarray:
+    i, j = np.meshgrid(np.arange(n_u - 1), np.arange(n_v), indexing="ij")
+    a = i * n_v + j
+    b = i * n_v + (j + 1) % n_v
+    c = (i + 1) * n_v + j
+    d = (i + 1) * n_v + (j + 1) % n_v
+    return np.concatenate([np.stack([a, b, d], -1), np.stack([a, d, c], -1)]).reshape(-1, 3)
+
+
+def build_parts(shape: FlyShape, *, n_u: int = 24, n_v: int = 16,
+                n_wing: int = 48) -> dict[str, PartGeometry]:
+    """Sample every part of ``shape`` (local frames)."""
+    u = 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, n_u))  # denser near the ends
+    # body: C(u) in the x-z plane, R(u)
+    cl = _clamped_spline(np.asarray(shape.centerline))
+    cxz = cl(u)
+    dxz = cl.derivative()(u)
+    center = np.column_stack([cxz[:, 0], np.zeros(n_u), cxz[:, 1]])
+    tangent = np.column_stack([dxz[:, 0], np.zeros(n_u), dxz[:, 1]])
+    radius = _clamped_spline(np.asarray(shape.body_radius))(u)
+    body = _revolve(center, tangent, radius, shape.lateral_ratio, n_v)
+    # head: about the x axis
+    hu = 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, max(n_u // 2, 6)))
+    hcenter = np.column_stack(
+        [shape.head_start + shape.head_length * hu, np.zeros_like(hu),
+         np.full_like(hu, shape.head_z)]
+    )
+    htan = np.tile([1.0, 0.0, 0.0], (len(hu), 1))
+    hradius = _clamped_spline(np.asarray(shape.head_radius))(hu)
+    head = _revolve(hcenter, htan, hradius, shape.lateral_ratio, n_v)
+    parts = {}
+    for name, rings in (("body", body), ("head", head)):
+        parts[name] = PartGeometry(
+            name, rings, rings.reshape(-1, 3), _tube_triangles(*rings.shape[:2]), False
+        )
+    # wings: closed planar outline, span along +y (right) or -y (left), in the z = 0 plane
+    outline = _periodic_spline(np.asarray(shape.wing_outline))(
+        np.linspace(0.0, 1.0, n_wing, endpoint=False)
+    )
+    for side, sign in WING_SIDES.items():
+        pts = np.column_stack([outline[:, 0], sign * outline[:, 1], np.zeros(n_wing)])
+        centre = pts.mean(axis=0)
+        allpts = np.vstack([pts, centre])
+        k = np.arange(n_wing)
+        tris = np.column_stack([np.full(n_wing, n_wing), k, (k + 1) % n_wing])
+        parts[side] = PartGeometry(side, pts[None], allpts, tris, True)
+    return parts
+
+
+class FlyModel:
+    """A fly shape sampled once, with the kinematic chain of Eqs. 5-6.
+
+    Parameters
+    ----------
+    shape : FlyShape
+    n_u, n_v : int
+        Rings along the body and points around each ring.
+    n_wing : int
+        Points on each wing outline.
+    """
+
+    def __init__(self, shape: FlyShape | None = None, *, n_u: int = 24, n_v: int = 16,
+                 n_wing: int = 48):
+        self.shape = shape if shape is not None else FlyShape()
+        self.parts = build_parts(self.shape, n_u=n_u, n_v=n_v, n_wing=n_wing)
+        self.hinges = {s: self.shape.hinge_position(s) for s in WING_SIDES}
+
+    @cached_property
+    def all_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every part's points stacked (P, 3) in local frames and the part index (P,)."""
+        pts = [self.parts[p].points for p in PARTS]
+        idx = np.concatenate([np.full(len(q), i) for i, q in enumerate(pts)])
+        return np.vstack(pts), idx
+
+    def transform(self, pose, part: str, points_local: np.ndarray) -> np.ndarray:
+        """Map part-frame points (P, 3) to world points (..., P, 3) for poses (..., 15).
+
+        Eq. 5: ``X' = Rb (Rw X + T_bw) + T`` for a wing, ``X' = Rb X + T`` for body/head.
+        """
+        T, qb, qlw, qrw = split_state(pose)
+        Rb = rotation_matrices(qb)
+        X = np.asarray(points_local, dtype=float)
+        if part in WING_SIDES:
+            Rw = rotation_matrices(qlw if part == "left_wing" else qrw)
+            X = np.einsum("...ij,pj->...pi", Rw, X) + self.hinges[part]
+            Xb = np.einsum("...ij,...pj->...pi", Rb, X)
+        elif part in ("body", "head"):
+            Xb = np.einsum("...ij,pj->...pi", Rb, X)
+        else:
+            raise InputError(f"Expected part one of {PARTS}, got {part!r}")
+        return Xb + T[..., None, :]
+
+    def world_points(self, pose) -> dict[str, np.ndarray]:
+        """Every part's surface points in the world for poses (..., 15): part -> (..., P, 3)."""
+        return {p: self.transform(pose, p, self.parts[p].points) for p in PARTS}
+
+    def world_rings(self, pose, part: str) -> np.ndarray:
+        """A part's rings (n_u, n_v, 3) in the world for one pose (15,)."""
+        g = self.parts[part]
+        n_u, n_v = g.rings.shape[:2]
+        return self.transform(pose, part, g.rings.reshape(-1, 3)).reshape(n_u, n_v, 3)
+
+    def landmarks(self, pose) -> dict[str, np.ndarray]:
+        """World positions of the six initialization points for poses (..., 15)."""
+        s = self.shape
+        out = {
+            "head": self.transform(pose, "body", s.head_tip[None])[..., 0, :],
+            "tail": self.transform(pose, "body", s.tail[None])[..., 0, :],
+        }
+        for side, prefix in (("left_wing", "left"), ("right_wing", "right")):
+            out[f"{prefix}_hinge"] = self.transform(pose, side, np.zeros((1, 3)))[..., 0, :]
+            out[f"{prefix}_tip"] = self.transform(pose, side, s.wing_tip(side)[None])[..., 0, :]
+        return out
+
+
+LANDMARKS = ("head", "tail", "left_hinge", "left_tip", "right_hinge", "right_tip")

@@ -1,0 +1,79 @@
+"""Rasterising the model's silhouettes in a camera.
+
+The body and head are tubes of convex elliptical cross-sections, so each slab between two
+consecutive rings is convex and its image is the convex hull of the two projected rings:
+a part's silhouette is the union of those hulls, filled with ``cv2.fillConvexPoly``. A wing
+is a planar simple polygon, filled with ``cv2.fillPoly``. Coordinates are sub-pixel
+(fixed point, ``shift`` bits) and edges anti-aliased, so the result is a coverage image
+0..255 in which a pixel centre is the point (column, row).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .camera import Camera
+from .model import PARTS, FlyModel
+
+__all__ = ["bounding_box", "render_part", "render_rings", "render_silhouettes"]
+
+_SHIFT = 4
+_SCALE = float(1 << _SHIFT)
+
+
+def _fixed(points_px: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    return np.round((points_px - offset) * _SCALE).astype(np.int32)
+
+
+def bounding_box(pixels: np.ndarray, camera: Camera, pad: int = 3) -> tuple[int, int, int, int]:
+    """Integer box ``(x0, y0, x1, y1)`` (exclusive end) around pixels (..., 2), in the image."""
+    p = pixels.reshape(-1, 2)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if len(p) == 0:
+        return 0, 0, 0, 0
+    x0 = int(np.clip(np.floor(p[:, 0].min()) - pad, 0, camera.width))
+    y0 = int(np.clip(np.floor(p[:, 1].min()) - pad, 0, camera.height))
+    x1 = int(np.clip(np.ceil(p[:, 0].max()) + pad + 1, 0, camera.width))
+    y1 = int(np.clip(np.ceil(p[:, 1].max()) + pad + 1, 0, camera.height))
+    return x0, y0, x1, y1
+
+
+def render_part(model: FlyModel, pose: np.ndarray, camera: Camera, part: str,
+                out: np.ndarray, *, box: tuple[int, int, int, int] | None = None,
+                antialias: bool = True) -> None:
+    """Draw one part's silhouette (coverage 255) into ``out`` (uint8, the box's size).
+
+    ``box`` is the image region that ``out`` covers (default: the whole image).
+    """
+    render_rings(model.world_rings(pose, part), camera, out, box=box,
+                 closed_outline=model.parts[part].closed_outline, antialias=antialias)
+
+
+def render_rings(rings_world: np.ndarray, camera: Camera, out: np.ndarray, *,
+                 box: tuple[int, int, int, int] | None = None, closed_outline: bool = False,
+                 antialias: bool = True) -> None:
+    """Draw a part given by its world rings (n_u, n_v, 3) into ``out`` (see render_part)."""
+    if np.any(camera.depth(rings_world) <= 0):
+        return  # part behind or through the camera: nothing sensible to draw
+    px = camera.project(rings_world)
+    offset = np.zeros(2) if box is None else np.array(box[:2], dtype=float)
+    line = cv2.LINE_AA if antialias else cv2.LINE_8
+    fixed = _fixed(px, offset)
+    if closed_outline:
+        cv2.fillPoly(out, [fixed[0]], 255, line, _SHIFT)
+        return
+    for i in range(len(fixed) - 1):
+        hull = cv2.convexHull(np.concatenate([fixed[i], fixed[i + 1]]))
+        cv2.fillConvexPoly(out, hull, 255, line, _SHIFT)
+
+
+def render_silhouettes(model: FlyModel, pose: np.ndarray, camera: Camera,
+                       parts=PARTS, *, antialias: bool = True) -> dict[str, np.ndarray]:
+    """Full-image coverage images (H, W) uint8, one per part, for one pose (15,)."""
+    out = {}
+    for part in parts:
+        img = np.zeros((camera.height, camera.width), np.uint8)
+        render_part(model, pose, camera, part, img, antialias=antialias)
+        out[part] = img
+    return out

@@ -1,0 +1,57 @@
+"""The command line: one-line errors, exit code 2, nothing overwritten."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from flytrack.cli import main
+
+
+def run(args, capsys):
+    """Exit code, stdout and stderr of the command line called with ``args``."""
+    try:
+        code = main(args)
+    except SystemExit as exc:
+        code = exc.code
+    out = capsys.readouterr()
+    return code or 0, out.out, out.err
+
+
+def test_synth_then_info(tmp_path, capsys):
+    code, out, _ = run(["synth", str(tmp_path / "r"), "--frames", "3", "--size", "64",
+                        "--fly-px", "24", "--no-masks"], capsys)
+    assert code == 0 and "wrote 3 frames x 3 cameras" in out
+    code, out, _ = run(["info", str(tmp_path / "r")], capsys)
+    assert code == 0
+    assert "3 frames at 6000 frames/s, 3 cameras" in out
+    assert "init point head: reprojection error" in out
+
+
+def test_existing_output_is_an_error_and_is_kept(tmp_path, capsys):
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "x").write_text("mine")
+    code, _, err = run(["synth", str(tmp_path / "r"), "--frames", "1"], capsys)
+    assert code == 2
+    assert err.count("\n") == 1 and "already exists" in err and "--overwrite" in err
+    assert (tmp_path / "r" / "x").read_text() == "mine"
+
+
+def test_bad_recording_is_one_line_exit_2(small_recording, capsys):
+    (small_recording / "recording.toml").write_text("fps = 100\nframes_per_second = 3\n")
+    code, _, err = run(["info", str(small_recording)], capsys)
+    assert code == 2
+    assert err.startswith("flytrack: error: ") and err.count("\n") == 1
+    assert "unknown key 'frames_per_second'" in err
+
+
+def test_bad_option_is_exit_2(capsys):
+    code, _, err = run(["synth", "x", "--cameras", "7"], capsys)
+    assert code == 2 and "--cameras" in err
+
+
+def test_console_script_has_no_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "flytrack.cli", "info", str(tmp_path)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and "no such recording file" in proc.stderr
