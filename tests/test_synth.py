@@ -169,3 +169,17 @@ def test_synth_config_validation(kw, msg):
 
     with pytest.raises(InputError, match=msg):
         SynthConfig(**kw)
+
+
+def test_truth_kinematics_file_has_the_generators_frequency_and_amplitude(tmp_path):
+    cfg = SynthConfig(frames=150, size=48, fly_px=16.0, seed=21, masks=False)
+    rec = synthesize(tmp_path / "r", cfg)
+    meta = json.loads((rec / "synth.json").read_text())
+    kin = np.genfromtxt(rec / "truth_kinematics.csv", delimiter=",", names=True)
+    traj = meta["trajectory"]
+    for prefix in ("left", "right"):
+        _, v_max, t_min, v_min = _strokes(kin[f"{prefix}_stroke_deg"])
+        amp = np.rad2deg(traj[f"{prefix}_wing"]["amplitude"])
+        assert np.allclose(v_max[1:-1] - v_min[1:len(v_max) - 1], amp, atol=0.5)
+        f_est = np.mean(FPS / np.diff(t_min))
+        assert f_est == pytest.approx(meta["wingbeat_frequency_hz"], abs=1.0)
