@@ -5,6 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import numpy as np
+
 from flytrack.cli import main
 
 
@@ -55,3 +57,29 @@ def test_console_script_has_no_traceback(tmp_path):
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "no such recording file" in proc.stderr
+
+
+def test_segment_writes_masks_table_and_figures(small_recording, tmp_path, capsys):
+    out = tmp_path / "seg"
+    code, stdout, err = run(["segment", str(small_recording), "-o", str(out), "--frames", "0:6"],
+                            capsys)
+    assert code == 0, err
+    assert "segmented 6 frames x 3 cameras" in stdout
+    import csv
+
+    import h5py
+
+    with h5py.File(out / "masks.h5") as f:
+        assert f["cam1"].shape == (6, 128, 128)
+        assert set(np.unique(f["cam2"][3])) <= {0, 1, 2} and (f["cam2"][3] == 2).any()
+    with (out / "segmentation.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 18 and rows[0]["status"] in ("ok", "kept_threshold")
+    assert (out / "overlay.png").stat().st_size > 1000
+    assert (out / "histogram.png").stat().st_size > 1000
+    # a second run keeps the outputs unless asked
+    code, _, err = run(["segment", str(small_recording), "-o", str(out)], capsys)
+    assert code == 2 and "already holds masks.h5" in err and err.count("\n") == 1
+    code, _, err = run(["segment", str(small_recording), "-o", str(out), "--frames", "5:99"],
+                       capsys)
+    assert code == 2 and "--frames: expected 0 <= A < B <= 24" in err

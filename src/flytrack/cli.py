@@ -76,6 +76,39 @@ def synth(out, scenario, frames, seed, fps, cameras, size, noise, blur, defocus,
 
 @cli.command()
 @click.argument("recording", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
+              help="Folder for masks.h5, segmentation.csv, overlay.png, histogram.png.")
+@click.option("--frames", "frame_spec", default=None, help="Frames A:B (B exclusive).")
+@click.option("--overlay-frame", type=int, default=None,
+              help="Frame shown in overlay.png and histogram.png (default: the middle one).")
+@click.option("--estimate-background", is_flag=True,
+              help="Ignore the recording's background images and estimate them from frames.")
+@click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
+def segment(recording, output, frame_spec, overlay_frame, estimate_background, overwrite):
+    """Segment RECORDING into body and appendage masks, for looking at."""
+    from tqdm import tqdm
+
+    from .errors import InputError
+    from .io import load_recording, parse_frame_range
+    from .segment_report import run_segment
+
+    rec = load_recording(recording)
+    frames = parse_frame_range(frame_spec, rec.n_frames, first=rec.first_frame)
+    if overlay_frame is not None and overlay_frame not in frames:
+        raise InputError(f"--overlay-frame: expected a frame in {frames.start}:{frames.stop}, "
+                         f"got {overlay_frame}")
+    if estimate_background:
+        rec.background_files = [None] * len(rec.cameras)
+    with tqdm(total=len(frames), unit="frame", desc="segment", disable=None, leave=False) as bar:
+        summary = run_segment(rec, output, frames=frames, overlay_frame=overlay_frame,
+                              overwrite=overwrite, progress=bar.update)
+    st = ", ".join(f"{k} {v}" for k, v in sorted(summary["statuses"].items()))
+    click.echo(f"segmented {summary['frames']} frames x {summary['cameras']} cameras "
+               f"({st}) into {output}")
+
+
+@cli.command()
+@click.argument("recording", type=click.Path(path_type=Path))
 def info(recording):
     """Check a recording and print what it holds."""
     from .io import load_recording

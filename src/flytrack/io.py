@@ -427,3 +427,61 @@ def _read_cameras(calib_path: Path, sizes, names, origin, *, context: Path) -> l
             )
         out.append(Camera(cam.K, cam.R, cam.t, w, h, name))
     return out
+
+
+# -- reading ahead ------------------------------------------------------------------------------
+def iter_frames(recording: Recording, indices: Sequence[int], *, workers: int = 2,
+                ahead: int = 6) -> Iterator[tuple[int, list[np.ndarray]]]:
+    """Yield ``(k, [frame of each camera])`` for frame indices, decoded ahead in threads.
+
+    Frames keep their native dtype. Image decoding releases the GIL, so ``workers``
+    threads read while the caller computes; at most ``ahead`` frames wait in memory.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    indices = list(indices)
+    n_cam = len(recording.frames)
+
+    def read(k):
+        return [recording.frames[c][k] for c in range(n_cam)]
+
+    if workers <= 0:
+        for k in indices:
+            yield k, read(k)
+        return
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        pending = {}
+        nxt = 0
+        for i, k in enumerate(indices):
+            while nxt < len(indices) and nxt <= i + ahead:
+                pending[nxt] = pool.submit(read, indices[nxt])
+                nxt += 1
+            yield k, pending.pop(i).result()
+
+
+def parse_frame_range(spec: str | None, n_frames: int, *, first: int = 0) -> range:
+    """Frames ``A:B`` (B exclusive, either side optional) of a recording, checked.
+
+    ``None`` means from ``first`` (the recording's first_frame) to the end.
+    """
+    from .errors import InputError
+
+    if spec is None:
+        return range(first, n_frames)
+    parts = spec.split(":")
+    try:
+        if len(parts) == 1:
+            a = int(parts[0])
+            b = a + 1
+        elif len(parts) == 2:
+            a = int(parts[0]) if parts[0].strip() else first
+            b = int(parts[1]) if parts[1].strip() else n_frames
+        else:
+            raise ValueError
+    except ValueError:
+        raise InputError(f"--frames: expected A:B (whole numbers), got {spec!r}") from None
+    if not 0 <= a < b <= n_frames:
+        raise InputError(
+            f"--frames: expected 0 <= A < B <= {n_frames} for this recording, got {spec!r}"
+        )
+    return range(a, b)

@@ -285,6 +285,7 @@ class _CameraLook:
     focus_depth: float
     defocus_per_mm: float
     noise_scale: np.ndarray  # float32 (H, W): noise standard deviation at the background
+    pipette: np.ndarray  # bool (H, W): where the pipette is in the image
 
 
 def _pipette_geometry(tip: np.ndarray):
@@ -296,7 +297,9 @@ def _pipette_geometry(tip: np.ndarray):
                            np.broadcast_to(z[:, None], (6, 16))], axis=-1)
 
 
-def _background(camera: Camera, rng: np.random.Generator, pipette_rings: np.ndarray) -> np.ndarray:
+def _background(camera: Camera, rng: np.random.Generator,
+                pipette_rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A camera's noiseless background (float32) and its pipette mask (bool)."""
     h, w = camera.height, camera.width
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     cx, cy = w * rng.uniform(0.4, 0.6), h * rng.uniform(0.4, 0.6)
@@ -312,7 +315,7 @@ def _background(camera: Camera, rng: np.random.Generator, pipette_rings: np.ndar
     wall = cv2.GaussianBlur(wall, (0, 0), 0.7)
     shadow = (1.0 - 0.2 * cov.astype(np.float32) / 255) * (
         1.0 - 0.45 * wall.astype(np.float32) / 255)
-    return np.clip(bg * shadow, 0.0, 1.0).astype(np.float32)
+    return np.clip(bg * shadow, 0.0, 1.0).astype(np.float32), (cov > 0) | (wall > 0)
 
 
 _LEG_HIPS = np.array([[0.40, 0.10, 0.28], [0.22, 0.12, 0.32], [0.02, 0.12, 0.30]])
@@ -344,6 +347,8 @@ class _Renderer:
         self.tau_wing = rng.uniform(0.60, 0.72)
         self.tau_leg = rng.uniform(0.35, 0.5)
         self.leg_px = max(1, int(round(0.05 * cfg.fly_px / 2.5)))
+        self.edge_light = rng.uniform(0.1, 0.25)
+        self.edge_px = max(0.5, 0.035 * cfg.fly_px)
 
     def frame(self, k: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Images (uint8) and label masks of frame k in every camera."""
@@ -386,7 +391,10 @@ class _Renderer:
             body = np.zeros((h, w), np.uint8)
             for part in ("body", "head"):
                 render_rings(rings[part][0], cam, body, box=box)
-            t_roi = 1.0 - (1.0 - self.tau_body) * (body.astype(np.float32) / 255.0)
+            # the cuticle is thinner towards the silhouette's edge: lighter there
+            inside = cv2.distanceTransform((body >= 128).view(np.uint8), cv2.DIST_L2, 3)
+            tau_b = self.tau_body + self.edge_light * np.exp(-inside / self.edge_px)
+            t_roi = 1.0 - (1.0 - tau_b) * (body.astype(np.float32) / 255.0)
             roi = np.zeros((h, w), np.uint8)
             n_sub = len(rings["left_wing"])
             for side in ("left_wing", "right_wing"):
@@ -484,9 +492,9 @@ def synthesize(out: str | Path, cfg: SynthConfig, *, overwrite: bool = False,
     pipette = _pipette_geometry(tip)
     looks = [
         _CameraLook(c, bg, float(c.depth(start)), 0.25 * cfg.fly_px / 90.0,
-                    (cfg.noise * np.sqrt(bg / 0.85)).astype(np.float32))
+                    (cfg.noise * np.sqrt(bg / 0.85)).astype(np.float32), pip)
         for c in cams
-        for bg in [_background(c, rng, pipette)]
+        for bg, pip in [_background(c, rng, pipette)]
     ]
     renderer = _Renderer(cfg, model, traj, looks, rng)
     times = np.arange(cfg.frames) / cfg.fps
@@ -546,10 +554,14 @@ def _write_frames(tmp: Path, cfg: SynthConfig, renderer: _Renderer, names: list[
                                       chunks=(1, cfg.size, cfg.size), compression="lzf")
             for n in names
         ]
+        for n, look in zip(names, renderer.looks, strict=True):
+            masks_file.create_dataset(f"pipette/{n}", data=look.pipette.astype(np.uint8),
+                                      compression="lzf")
         masks_file.attrs["label_bits"] = json.dumps(LABEL_BITS)
         masks_file.attrs["description"] = (
             "per camera, frame, row, column: bit 1 body+head, 2 left wing, 4 right wing, 8 legs "
-            "(geometric silhouettes at mid-shutter, before blur)"
+            "(geometric silhouettes at mid-shutter, before blur); pipette/<camera>: the static "
+            "pipette's pixels"
         )
     params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
     try:
