@@ -12,11 +12,12 @@ static clutter (the pipette) divide out, and one threshold serves the whole imag
 
 Decisions (where the paper is thin):
 
-- Background: the recording's background image when given; otherwise the per-pixel 80th
-  percentile of up to 64 frames spread over the recording. The fly is darker than the
-  back-light and moves, so a pixel is right as long as the fly covers it in fewer than
-  80 % of those frames; on pure noise the estimate is biased by +0.84 sigma, a sixth of
-  the detection threshold.
+- Background: the recording's background image when given; otherwise the per-pixel 95th
+  percentile of up to 64 frames spread over the recording, scaled back by the median ratio
+  of the frames to it (which removes the percentile's noise bias of +1.6 sigma). The fly
+  is darker than the back-light, so a pixel is right as long as the fly covers it in fewer
+  than 95 % of those frames: a fly that climbs along a camera's axis stays over the same
+  pixels for most of a take-off.
 - Noise: sigma of the transmission from the median absolute deviation of a frame's
   transmission from 1 (robust to the fly, which covers a few percent of the pixels).
 - Foreground: transmission below ``1 - k sigma`` (k = 5 by default: one false pixel in
@@ -76,7 +77,7 @@ class SegmentConfig:
     em_iterations: int = 25
     min_weight: float = 0.03
     background_frames: int = 64
-    background_percentile: float = 80.0
+    background_percentile: float = 95.0
     max_foreground_fraction: float = 0.25
     margin_px: int = 3
 
@@ -95,8 +96,9 @@ class SegmentConfig:
 
 # -- background and noise ----------------------------------------------------------------------
 def estimate_background(frames, n_frames: int, *, samples: int = 64,
-                        percentile: float = 80.0) -> np.ndarray:
-    """Per-pixel ``percentile`` of up to ``samples`` frames spread over the recording.
+                        percentile: float = 95.0) -> np.ndarray:
+    """Per-pixel ``percentile`` of up to ``samples`` frames spread over the recording,
+    scaled back by the noise's bias.
 
     ``frames`` is anything indexable by frame number (a FrameSource, a list, an array).
     Returns float32 in the frames' own units.
@@ -105,7 +107,15 @@ def estimate_background(frames, n_frames: int, *, samples: int = 64,
         raise InputError(f"Expected at least one frame to estimate a background, got {n_frames}")
     idx = np.unique(np.linspace(0, n_frames - 1, min(samples, n_frames)).round().astype(int))
     stack = np.stack([np.asarray(frames[int(i)], dtype=np.float32) for i in idx])
-    return np.percentile(stack, percentile, axis=0).astype(np.float32)
+    high = np.percentile(stack, percentile, axis=0).astype(np.float32)
+    if len(idx) < 3:
+        return high
+    # a high percentile of noise sits above its mean: scale it back by the median ratio of
+    # the samples to it (the background dominates the pixels, so that median is noise's)
+    sub = stack[:, ::3, ::3]
+    ref = np.maximum(high[::3, ::3], 1e-6)
+    ratio = float(np.median(sub / ref))
+    return (high * min(ratio, 1.0)).astype(np.float32)
 
 
 def estimate_noise(frame: np.ndarray, background: np.ndarray, *, step: int = 2) -> float:
