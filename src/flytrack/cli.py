@@ -107,6 +107,97 @@ def segment(recording, output, frame_spec, overlay_frame, estimate_background, o
                f"({st}) into {output}")
 
 
+def _load_prior(prior_files, no_prior):
+    from .prior import MotionDatabase, default_database, read_pose_csv
+
+    if no_prior:
+        return None
+    if prior_files:
+        return MotionDatabase([read_pose_csv(p) for p in prior_files])
+    return default_database()
+
+
+def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite):
+    """Track a recording into ``output``; return (result, paths, seconds)."""
+    import time
+
+    from tqdm import tqdm
+
+    from .io import load_recording, parse_frame_range
+    from .segment_report import check_outputs
+    from .track import track_recording
+    from .track_output import OUTPUTS, write_track
+
+    rec = load_recording(recording)
+    frames = parse_frame_range(frame_spec, rec.n_frames, first=rec.first_frame)
+    check_outputs(Path(output), OUTPUTS, overwrite=overwrite)
+    prior = _load_prior(prior_files, no_prior)
+    t0 = time.perf_counter()
+    with tqdm(total=len(frames), unit="frame", desc="track", disable=None, leave=False) as bar:
+        result = track_recording(rec, frames=frames, prior=prior, progress=bar.update)
+    seconds = time.perf_counter() - t0
+    options = {"frames": f"{frames.start}:{frames.stop}", "prior": [str(p) for p in prior_files]
+               or ("none" if no_prior else "default")}
+    paths = write_track(result, output, up=rec.up, options=options, overwrite=overwrite)
+    return result, paths, seconds
+
+
+def _status_line(result) -> str:
+    from collections import Counter
+
+    counts = Counter(result.status)
+    return ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+
+
+@cli.command()
+@click.argument("recording", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
+              help="Folder for pose.csv, track.h5 and kinematics.csv.")
+@click.option("--frames", "frame_spec", default=None, help="Frames A:B (B exclusive).")
+@click.option("--prior", "prior_files", multiple=True, type=click.Path(path_type=Path),
+              help="pose.csv files of tracked flights for the motion prior (repeatable); "
+                   "default: the database flytrack ships.")
+@click.option("--no-prior", is_flag=True, help="Predict at constant velocity only.")
+@click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
+def track(recording, output, frame_spec, prior_files, no_prior, overwrite):
+    """Track the fly's body and wings in RECORDING."""
+    result, paths, seconds = _run_track(recording, output, frame_spec, prior_files, no_prior,
+                                        overwrite)
+    click.echo(f"tracked {result.n} frames in {seconds:.1f} s ({result.n / seconds:.1f} "
+               f"frames/s): {_status_line(result)}")
+    if result.message:
+        click.echo(f"warning: {result.message}", err=True)
+    for p in paths.values():
+        click.echo(f"  {p}")
+
+
+@cli.command()
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=Path("flytrack-demo"),
+              show_default=True, help="Folder for the synthetic recording and its track.")
+@click.option("--frames", type=click.IntRange(20, 5000), default=300, show_default=True)
+@click.option("--seed", type=int, default=2009, show_default=True)
+@click.option("--overwrite", is_flag=True, help="Replace the demo folder if it exists.")
+def demo(output, frames, seed, overwrite):
+    """Synthesize a voluntary take-off, track it and print the accuracy against its truth."""
+    from .evaluate import accuracy_table, evaluate_against_truth
+    from .io import prepare_output_dir
+    from .synth import SynthConfig, synthesize
+
+    prepare_output_dir(output, overwrite=overwrite)
+    rec_dir = output / "recording"
+    click.echo(f"synthesizing a voluntary take-off ({frames} frames, 3 cameras) ...")
+    synthesize(rec_dir, SynthConfig(frames=frames, seed=seed), overwrite=overwrite)
+    click.echo("tracking ...")
+    result, paths, seconds = _run_track(rec_dir, output / "track", None, (), False, overwrite)
+    click.echo(f"tracked {result.n} frames in {seconds:.1f} s ({result.n / seconds:.1f} "
+               f"frames/s): {_status_line(result)}")
+    table = evaluate_against_truth(output / "track", rec_dir / "truth.csv")
+    click.echo(accuracy_table(table))
+    click.echo(f"recording: {rec_dir}")
+    for p in paths.values():
+        click.echo(f"  {p}")
+
+
 @cli.command()
 @click.argument("recording", type=click.Path(path_type=Path))
 def info(recording):

@@ -52,14 +52,30 @@ def render_part(model: FlyModel, pose: np.ndarray, camera: Camera, part: str,
 
 def render_rings(rings_world: np.ndarray, camera: Camera, out: np.ndarray, *,
                  box: tuple[int, int, int, int] | None = None, closed_outline: bool = False,
-                 antialias: bool = True) -> None:
-    """Draw a part given by its world rings (n_u, n_v, 3) into ``out`` (see render_part)."""
+                 antialias: bool = True, supersample: int = 1) -> None:
+    """Draw a part given by its world rings (n_u, n_v, 3) into ``out`` (see render_part).
+
+    OpenCV fills every pixel a polygon's edge touches, which makes a silhouette about half
+    a pixel too wide on each side. ``supersample=F`` draws at F times the resolution and
+    averages back (coverage exact to 1/F^2, the widening down to 1/(2F) px): for images that
+    must be geometrically right (synthetic ground truth).
+    """
     if np.any(camera.depth(rings_world) <= 0):
         return  # part behind or through the camera: nothing sensible to draw
     px = camera.project(rings_world)
     offset = np.zeros(2) if box is None else np.array(box[:2], dtype=float)
-    line = cv2.LINE_AA if antialias else cv2.LINE_8
-    fixed = _fixed(px, offset)
+    if supersample > 1:
+        f = int(supersample)
+        big = np.zeros((out.shape[0] * f, out.shape[1] * f), np.uint8)
+        _fill(big, _fixed((px - offset + 0.5) * f - 0.5, np.zeros(2)), closed_outline,
+              cv2.LINE_8)
+        small = cv2.resize(big, (out.shape[1], out.shape[0]), interpolation=cv2.INTER_AREA)
+        np.maximum(out, small, out=out)
+        return
+    _fill(out, _fixed(px, offset), closed_outline, cv2.LINE_AA if antialias else cv2.LINE_8)
+
+
+def _fill(out: np.ndarray, fixed: np.ndarray, closed_outline: bool, line: int) -> None:
     if closed_outline:
         cv2.fillPoly(out, [fixed[0]], 255, line, _SHIFT)
         return

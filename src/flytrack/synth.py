@@ -56,6 +56,7 @@ POSE_COLUMNS = (
     "qlw_x", "qlw_y", "qlw_z", "qlw_w", "qrw_x", "qrw_y", "qrw_z", "qrw_w",
 )
 LABEL_BITS = {"body": 1, "left_wing": 2, "right_wing": 4, "legs": 8}
+_SS = 4  # supersampling of the fly's silhouettes: geometrically exact edges
 D2R = math.pi / 180.0
 
 
@@ -390,7 +391,7 @@ class _Renderer:
             lab = label[y0:y1, x0:x1]
             body = np.zeros((h, w), np.uint8)
             for part in ("body", "head"):
-                render_rings(rings[part][0], cam, body, box=box)
+                render_rings(rings[part][0], cam, body, box=box, supersample=_SS)
             # the cuticle is thinner towards the silhouette's edge: lighter there
             inside = cv2.distanceTransform((body >= 128).view(np.uint8), cv2.DIST_L2, 3)
             tau_b = self.tau_body + self.edge_light * np.exp(-inside / self.edge_px)
@@ -401,7 +402,7 @@ class _Renderer:
                 acc = np.zeros((h, w), np.float32)
                 for j, r in enumerate(rings[side]):
                     roi[:] = 0
-                    render_rings(r, cam, roi, box=box, closed_outline=True)
+                    render_rings(r, cam, roi, box=box, closed_outline=True, supersample=_SS)
                     acc += roi
                     if j == n_sub // 2:
                         lab |= (roi >= 128).astype(np.uint8) * np.uint8(LABEL_BITS[side])
@@ -434,7 +435,9 @@ def write_table(path: Path, columns, data: dict | np.ndarray) -> None:
     for row in zip(*cols, strict=True):
         cells = []
         for v in row:
-            if isinstance(v, np.integer | int):
+            if isinstance(v, bool | np.bool_):
+                cells.append(str(int(v)))
+            elif isinstance(v, np.integer | int):
                 cells.append(str(int(v)))
             elif isinstance(v, str):
                 cells.append(v)

@@ -1,0 +1,143 @@
+"""The sigma-point Kalman filter of the tracker, with constraint projection.
+
+State ``p`` (15,) as DESIGN.md; prediction from the motion prior (Eq. 1); measurement
+update by iterated registration (Eq. 2, Eqs. 13-14). The measurement model is the paper's:
+``h(p) = M(p) X x n`` with ``z = m`` for every correspondence (3D model point X, Pluecker
+ray (n, m)), so the innovation ``z - h(p)`` is minus the point-to-ray residual.
+
+The sigma-point step is the central-difference form of the SPKF (Noergaard et al. 2000;
+van der Merwe & Wan 2003): with ``P = S S^T`` (Cholesky) and 2n sigma points
+``chi_j = x +- c S_j`` projected onto the constraints (``w = w2(w1(.))``, Julier & LaViola
+2007), the statistically linearised measurement Jacobian is ``H S = D`` with
+``D_j = (h(chi_j+) - h(chi_j-)) / 2c``. The measurement has hundreds to thousands of rows
+and a diagonal noise R, so the update is written in information form (Woodbury), whose only
+solves are n x n:
+
+    A    = I + D^T R^-1 D                                  (n x n)
+    x+   = x- + S A^-1 D^T R^-1 (z - h(x_i) - D S^-1 (x- - x_i))   (iterated, IEKF form)
+    P+   = S A^-1 S^T
+
+The update is iterated (Sibley et al. 2006) with the correspondences recomputed at each
+iterate, like ICP (the paper). Residuals are weighted robustly (Huber) against edges of
+clutter or of the other wing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+
+from .constraints import project
+from .model import FlyModel
+from .register import Correspondences, residuals
+
+__all__ = ["FilterConfig", "UpdateResult", "process_noise", "update"]
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Noise and iteration options of the SPKF.
+
+    Process noise is given as the largest plausible accelerations (the prediction error of
+    a constant-velocity model over one frame is about ``a dt^2 / 2``), so that it follows
+    the frame rate: translational ``accel_mm_s2``, body angular ``body_accel_rad_s2`` and
+    wing angular ``wing_accel_rad_s2``.
+    """
+
+    accel_mm_s2: float = 2.0e5
+    body_accel_rad_s2: float = 4.0e4
+    wing_accel_rad_s2: float = 3.0e6
+    min_sigma_mm: float = 0.004
+    min_sigma_body_rad: float = 0.004
+    min_sigma_wing_rad: float = 0.02
+    pixel_sigma: float = 1.0
+    huber_k: float = 2.0
+    iterations: int = 5
+    tol: float = 1e-4
+    spread: float = float(np.sqrt(3.0))
+    roll_constraint: bool = True
+    min_correspondences: int = 20
+
+
+def process_noise(cfg: FilterConfig, dt: float) -> np.ndarray:
+    """Diagonal process noise Q (15, 15) for a frame interval dt (s)."""
+    sig_t = max(0.5 * cfg.accel_mm_s2 * dt * dt, cfg.min_sigma_mm)
+    # a rotation by angle a moves the quaternion's components by about a / 2
+    sig_b = max(0.5 * cfg.body_accel_rad_s2 * dt * dt, cfg.min_sigma_body_rad) / 2
+    sig_w = max(0.5 * cfg.wing_accel_rad_s2 * dt * dt, cfg.min_sigma_wing_rad) / 2
+    d = np.r_[np.full(3, sig_t), np.full(4, sig_b), np.full(8, sig_w)]
+    return np.diag(d * d)
+
+
+@dataclass
+class UpdateResult:
+    """The posterior of one frame and how it was reached."""
+
+    x: np.ndarray
+    P: np.ndarray
+    corr: Correspondences
+    residual_px: float
+    iterations: int
+    converged: bool
+    history: list = field(default_factory=list)
+
+
+def _sigma_residuals(model: FlyModel, x: np.ndarray, S: np.ndarray, corr: Correspondences,
+                     c: float, roll: bool):
+    n = len(x)
+    chi = np.concatenate([x + c * S.T, x - c * S.T])  # (2n, 15): rows are sigma points
+    chi = project(chi, model, roll=roll)
+    y = residuals(model, chi, corr).reshape(2 * n, -1)  # (2n, 3M)
+    D = (y[:n] - y[n:]).T / (2.0 * c)  # (3M, n)
+    return D
+
+
+def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
+           correspond: Callable[[np.ndarray], Correspondences], cfg: FilterConfig | None = None
+           ) -> UpdateResult:
+    """Iterated SPKF measurement update of a predicted state.
+
+    ``correspond(x)`` registers the model at state x and returns its correspondences.
+    """
+    cfg = cfg or FilterConfig()
+    x_pred = project(x_pred, model, roll=cfg.roll_constraint)
+    S = np.linalg.cholesky(P_pred + 1e-15 * np.eye(len(x_pred)))
+    x = x_pred.copy()
+    A = np.eye(len(x))
+    corr = Correspondences.empty()
+    hist = []
+    converged = False
+    it = 0
+    for it in range(1, cfg.iterations + 1):
+        corr = correspond(x)
+        if len(corr) < cfg.min_correspondences:
+            break
+        r0 = residuals(model, x[None], corr)[0]  # (M, 3), mm
+        sigma = cfg.pixel_sigma * corr.mm_per_px  # (M,)
+        norm = np.linalg.norm(r0, axis=1) / sigma
+        w = np.where(norm > cfg.huber_k, cfg.huber_k / np.maximum(norm, 1e-12), 1.0)
+        rinv = np.repeat(w / (sigma * sigma), 3)  # diagonal of R^-1, (3M,)
+        D = _sigma_residuals(model, x, S, corr, cfg.spread, cfg.roll_constraint)
+        DtR = D.T * rinv  # (n, 3M)
+        A = np.eye(len(x)) + DtR @ D
+        delta = scipy.linalg.solve_triangular(S, x_pred - x, lower=True)
+        innov = -r0.ravel() - D @ delta  # z - h(x_i) - H (x- - x_i)
+        step = scipy.linalg.solve(A, DtR @ innov, assume_a="pos")
+        x_new = project(x_pred + S @ step, model, roll=cfg.roll_constraint)
+        change = float(np.abs(x_new - x).max())
+        x = x_new
+        hist.append((len(corr), float(np.median(np.abs(corr.offset_px))), change))
+        if change < cfg.tol:
+            converged = True
+            break
+    P = S @ scipy.linalg.solve(A, S.T, assume_a="pos")
+    P = 0.5 * (P + P.T)
+    if len(corr):
+        r = np.linalg.norm(residuals(model, x[None], corr)[0], axis=1) / corr.mm_per_px
+        res_px = float(np.mean(r))
+    else:
+        res_px = float("nan")
+    return UpdateResult(x, P, corr, res_px, it, converged, hist)

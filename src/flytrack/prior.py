@@ -1,0 +1,269 @@
+"""Motion prediction via scaled motion dynamics (the paper's Eqs. 7-11, Fig. 6).
+
+A training database holds temporally ordered pose sequences. Scaled copies of every
+sequence are made over a range of time scales (translation by linear interpolation,
+rotations by Slerp), so that a fly beating its wings faster or slower, or filmed at another
+frame rate, still finds its motion in the database: the prior is velocity invariant. To
+predict frame k+1, the last ``m`` tracked wing joint states are matched against every
+sublist of every scaled copy (Eq. 8, wing quaternions only, invariant to the body's
+orientation), and the relative motion from the match to its next sample is applied to
+the current state (Eqs. 9-10).
+
+Decisions (DESIGN.md, and departures said here): quaternions are compared up to sign;
+the body, whose motion is not stereotyped like the wingbeat, is predicted at constant
+velocity on the manifold by default (``body_from_database=True`` applies the database's
+body motion as Eqs. 9-11 do, expressed in the body frame so that it does not depend on the
+database fly's heading). Without a database, or when no sublist matches well, everything
+is predicted at constant velocity.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from .errors import InputError, RecordingError
+from .model import normalize_state
+
+__all__ = ["MotionDatabase", "constant_velocity", "default_database", "read_pose_csv"]
+
+POSE_STATE_COLUMNS = ("x", "y", "z", "qb_x", "qb_y", "qb_z", "qb_w", "qlw_x", "qlw_y", "qlw_z",
+                      "qlw_w", "qrw_x", "qrw_y", "qrw_z", "qrw_w")
+
+
+def _rot(q):
+    return Rotation.from_quat(np.asarray(q, float).reshape(-1, 4))
+
+
+def constant_velocity(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
+    """Predict the next state from two consecutive states at constant velocity.
+
+    Translation linearly; the body's rotation by its body-frame increment
+    ``Rb' = Rb (Rb_prev^T Rb)``; each wing's by its increment in the body frame
+    ``Rw' = (Rw Rw_prev^T) Rw`` (the composition of Eq. 10).
+    """
+    prev = np.asarray(prev, float)
+    cur = np.asarray(cur, float)
+    out = np.empty(15)
+    out[:3] = 2 * cur[:3] - prev[:3]
+    b0, b1 = _rot(prev[3:7]), _rot(cur[3:7])
+    out[3:7] = (b1 * (b0.inv() * b1)).as_quat()[0]
+    for s in (slice(7, 11), slice(11, 15)):
+        w0, w1 = _rot(prev[s]), _rot(cur[s])
+        out[s] = ((w1 * w0.inv()) * w1).as_quat()[0]
+    return normalize_state(out)
+
+
+def _aligned(q: np.ndarray) -> np.ndarray:
+    """Quaternion sequences (..., N, 4) with signs made continuous along N."""
+    q = np.array(q, dtype=float)
+    dots = np.sum(q[..., 1:, :] * q[..., :-1, :], axis=-1)
+    flips = np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=-1)
+    q[..., 1:, :] *= flips[..., None]
+    return q
+
+
+def _resample(seq: np.ndarray, scale: float) -> np.ndarray:
+    """A pose sequence (N, 15) played ``scale`` times slower: round(scale (N - 1)) + 1 samples."""
+    n = len(seq)
+    t = np.arange(n, dtype=float)
+    m = max(int(round(scale * (n - 1))) + 1, 2)
+    tn = np.linspace(0.0, n - 1.0, m)
+    out = np.empty((m, 15))
+    for i in range(3):
+        out[:, i] = np.interp(tn, t, seq[:, i])
+    for s in (slice(3, 7), slice(7, 11), slice(11, 15)):
+        out[:, s] = Slerp(t, _rot(seq[:, s]))(tn).as_quat()
+    return out
+
+
+class MotionDatabase:
+    """Scaled copies of training pose sequences, matched on wing quaternions (Eq. 8).
+
+    Parameters
+    ----------
+    sequences : list of (N_i, 15) arrays
+        Temporally ordered poses (NaN rows split a sequence).
+    scales : sequence of float
+        Time scales of the copies (> 1: slower than recorded). The default, 0.4 to 2.5 in
+        geometric steps of 5 %, covers the wingbeat of a fly filmed at 0.4 to 2.5 times the
+        database's frame rate (or beating that much slower or faster).
+    m : int
+        Length of the matched history (the paper's m = 5).
+    max_cost : float
+        Mean quaternion distance (chord, per wing and sample) above which a match is
+        refused and constant velocity used instead.
+    body_from_database : bool
+        Also predict the body's motion from the match (as Eqs. 9-11), instead of at
+        constant velocity.
+    min_motion : float
+        Quaternion chord (about half the angle in radians) a wing must have moved over the
+        history for the database to be asked; still wings are predicted at constant
+        velocity.
+    """
+
+    def __init__(self, sequences: Sequence[np.ndarray], *, scales: Sequence[float] | None = None,
+                 m: int = 5, max_cost: float = 0.12, body_from_database: bool = False,
+                 min_motion: float = 0.05):
+        if m < 2:
+            raise InputError(f"Expected a history length m >= 2, got {m}")
+        self.m = m
+        self.max_cost = max_cost
+        self.body_from_database = body_from_database
+        self.full_search_every = 25
+        self.min_motion = min_motion
+        self._near: float | None = None
+        self._calls = 0
+        if scales is None:
+            scales = np.geomspace(0.4, 2.5, int(np.log(2.5 / 0.4) / np.log(1.05)) + 1)
+        self.scales = np.asarray(scales, dtype=float)
+        pieces = []
+        for seq in sequences:
+            seq = np.asarray(seq, dtype=float)
+            if seq.ndim != 2 or seq.shape[1] != 15:
+                raise InputError(f"Expected pose sequences of shape (N, 15), got {seq.shape}")
+            ok = np.all(np.isfinite(seq), axis=1)
+            # split at missing frames: each run of tracked frames is its own sequence
+            edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(int), 0]))
+            for a, b in zip(edges[::2], edges[1::2], strict=True):
+                if b - a > m + 1:
+                    pieces.append(normalize_state(seq[a:b]))
+        seqs, scale_of, valid = [], [], []
+        for seq in pieces:
+            for sc in self.scales:
+                rs = _resample(seq, sc)
+                if len(rs) <= m:
+                    continue
+                v = np.zeros(len(rs), bool)
+                v[m - 1:-1] = True  # a window of m ends here and a next sample exists
+                seqs.append(rs)
+                scale_of.append(np.full(len(rs), sc))
+                valid.append(v)
+        self.n_sequences = len(pieces)
+        self._seq = np.concatenate(seqs) if seqs else np.zeros((0, 15))
+        self._scale = np.concatenate(scale_of) if seqs else np.zeros(0)
+        self._valid = np.concatenate(valid) if seqs else np.zeros(0, bool)
+        self._wings = (np.ascontiguousarray(self._seq[:, 7:11]),
+                       np.ascontiguousarray(self._seq[:, 11:15]))
+
+    def __len__(self) -> int:
+        return self.n_sequences
+
+    def match(self, history: np.ndarray) -> tuple[float, float, int] | None:
+        """Best match of the last m states (m, 15) over all scaled copies (Eq. 8).
+
+        Returns (mean distance per wing and sample, scale, index of the matched window's
+        last sample in the concatenated copies), or None without a database.
+        """
+        h = np.asarray(history, dtype=float)[-self.m:]
+        if len(h) < self.m or not self._valid.any():
+            return None
+        rows = None
+        if self._near is not None and self._calls % self.full_search_every:
+            # the wingbeat's speed changes slowly: look near the last matched scale first
+            rows = np.flatnonzero(np.abs(np.log(self._scale / self._near)) <= np.log(1.25))
+        self._calls += 1
+        found = self._match_rows(h, rows)
+        if rows is not None and found[0] > self.max_cost:
+            found = self._match_rows(h, None)
+        self._near = found[1]
+        return found
+
+    def _match_rows(self, h: np.ndarray, rows) -> tuple[float, float, int]:
+        wl, wr = self._wings
+        valid, scale = self._valid, self._scale
+        if rows is not None:
+            wl, wr, valid, scale = wl[rows], wr[rows], valid[rows], scale[rows]
+        d = 0.0
+        for wings, qh in ((wl, h[:, 7:11]), (wr, h[:, 11:15])):
+            dots = np.abs(wings @ qh.T)  # (N, m)
+            # chord distance of unit quaternions up to sign: |a - b| = sqrt(2 - 2 |a.b|)
+            d = d + np.sqrt(np.maximum(2.0 - 2.0 * dots, 0.0))
+        n, m = len(d), self.m
+        cost = np.full(n, np.inf)
+        acc = np.zeros(n - m + 1)
+        for i in range(m):  # the window ending at j holds samples j-m+1 .. j
+            acc += d[i:n - m + 1 + i, i]
+        cost[m - 1:] = acc
+        cost[~valid] = np.inf
+        j = int(np.argmin(cost))
+        jj = int(rows[j]) if rows is not None else j
+        return float(cost[j] / (2 * m)), float(scale[j]), jj
+
+    def _still(self, h: np.ndarray) -> bool:
+        """True when neither wing moved over the history: a still window matches any
+        still moment of the database at any scale and says nothing of what comes next."""
+        for s in (slice(7, 11), slice(11, 15)):
+            if 1.0 - abs(float(h[0, s] @ h[-1, s])) > 0.5 * self.min_motion ** 2:
+                return False
+        return True
+
+    def predict(self, history: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Predict the next state from tracked states (>= 2 rows, last one current).
+
+        Returns the prediction and whether the database was used (else constant velocity).
+        """
+        h = np.asarray(history, dtype=float)
+        if len(h) < 2:
+            raise InputError(f"Expected at least 2 states to predict from, got {len(h)}")
+        cv = constant_velocity(h[-2], h[-1])
+        if len(h) < self.m or self._still(h[-self.m:]):
+            return cv, False
+        found = self.match(h)
+        if found is None or found[0] > self.max_cost:
+            return cv, False
+        j = found[2]
+        seq = self._seq
+        cur = h[-1]
+        out = cv.copy()
+        for s in (slice(7, 11), slice(11, 15)):
+            # Eq. 9: dQ = Q~_{j+1} Q~_j^-1 ; Eq. 10: Q_{k+1} = dQ Q_k
+            dq = _rot(seq[j + 1, s]) * _rot(seq[j, s]).inv()
+            out[s] = (dq * _rot(cur[s])).as_quat()[0]
+        if self.body_from_database:
+            # Eqs. 9 and 11, in the body frame so the database fly's heading does not matter
+            b0, b1 = _rot(seq[j, 3:7]), _rot(seq[j + 1, 3:7])
+            bc = _rot(cur[3:7])
+            out[3:7] = (bc * (b0.inv() * b1)).as_quat()[0]
+            dT = b0.inv().apply(seq[j + 1, :3] - seq[j, :3])[0]
+            out[:3] = cur[:3] + bc.apply(dT)[0]
+        return normalize_state(out), True
+
+
+def read_pose_csv(path: str | Path) -> np.ndarray:
+    """The states (N, 15) of a pose.csv or truth.csv (DESIGN.md columns); NaN rows kept."""
+    path = Path(path)
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.reader(fh))
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read pose file ({exc.strerror})") from None
+    if not rows:
+        raise RecordingError(f"{path}: empty pose file; expected a header and rows")
+    header = [c.strip() for c in rows[0]]
+    missing = [c for c in POSE_STATE_COLUMNS if c not in header]
+    if missing:
+        raise RecordingError(f"{path}: missing pose column {missing[0]!r}; expected the "
+                             f"pose.csv columns {', '.join(POSE_STATE_COLUMNS)}")
+    idx = [header.index(c) for c in POSE_STATE_COLUMNS]
+    out = np.full((len(rows) - 1, 15), np.nan)
+    for i, r in enumerate(rows[1:]):
+        try:
+            out[i] = [float(r[j]) if r[j].strip() else np.nan for j in idx]
+        except (ValueError, IndexError):
+            raise RecordingError(f"{path}: line {i + 2}: expected numbers in the pose "
+                                 "columns") from None
+    return out
+
+
+def default_database(**kw) -> MotionDatabase:
+    """The database shipped with flytrack (see ``flytrack/data/prior/README.md``)."""
+    root = resources.files("flytrack") / "data" / "prior"
+    seqs = [read_pose_csv(Path(str(p))) for p in sorted(root.iterdir(), key=lambda p: p.name)
+            if p.name.endswith(".csv")]
+    return MotionDatabase(seqs, **kw)

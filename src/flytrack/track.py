@@ -1,0 +1,236 @@
+"""The tracker: segmentation -> motion prior -> registration + SPKF, frame by frame.
+
+This module only orchestrates (DESIGN.md's data flow); each step lives in its own module.
+Frames are decoded ahead in threads while the tracker works. Every frame gets a status:
+
+- ``ok``: fitted, residual and silhouette overlap within bounds;
+- ``poor_fit``: fitted, but the mean residual or the model/mask overlap says the fit is bad;
+- ``predicted``: too few edges to fit (fly out of view, every camera empty): the pose is
+  the motion prior's prediction and its covariance grows;
+- ``lost``: more than ``max_predicted`` frames in a row predicted; the poses go on being
+  predicted but should not be used.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import RecordingError
+from .filter import FilterConfig, process_noise, update
+from .init import pose_from_landmarks, registration_model, triangulate_init_points
+from .io import Recording, iter_frames
+from .model import FlyModel, FlyShape
+from .prior import MotionDatabase, constant_velocity
+from .register import GROUP_INDEX, RegisterConfig, prepare_targets, register
+from .render import render_rings
+from .segment import SegmentConfig, make_segmenters
+
+__all__ = ["STATUSES", "TrackConfig", "TrackResult", "track_recording"]
+
+STATUSES = ("ok", "poor_fit", "predicted", "lost")
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """Options of the tracker (each component has its own config)."""
+
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    register: RegisterConfig = field(default_factory=RegisterConfig)
+    segment: SegmentConfig = field(default_factory=SegmentConfig)
+    wing_hypotheses: int = 8
+    init_sigma_mm: float = 0.05
+    init_sigma_body_rad: float = 0.05
+    init_sigma_wing_rad: float = 0.15
+    poor_residual_px: float = 2.0
+    poor_iou: float = 0.6
+    max_predicted: int = 10
+    read_workers: int = 2
+
+
+@dataclass
+class TrackResult:
+    """Per-frame results of a tracked recording (N frames, C cameras)."""
+
+    frames: np.ndarray
+    fps: float
+    state: np.ndarray  # (N, 15)
+    covariance: np.ndarray  # (N, 15, 15)
+    residual_px: np.ndarray  # (N,)
+    correspondences: np.ndarray  # (N, C)
+    iou: np.ndarray  # (N, C)
+    status: list[str]
+    iterations: np.ndarray
+    used_prior: np.ndarray  # (N,) bool: the database (not constant velocity) predicted
+    shape: FlyShape
+    camera_names: list[str]
+    timing: dict[str, float]
+    message: str = ""
+
+    @property
+    def n(self) -> int:
+        return len(self.frames)
+
+
+def _initial_covariance(cfg: TrackConfig) -> np.ndarray:
+    d = np.r_[np.full(3, cfg.init_sigma_mm), np.full(4, cfg.init_sigma_body_rad / 2),
+              np.full(8, cfg.init_sigma_wing_rad / 2)]
+    return np.diag(d * d)
+
+
+def _wing_costs(model: FlyModel, x: np.ndarray, cameras, targets, rcfg) -> dict[str, float]:
+    """Registration cost of each wing at state x: mean |edge offset|, gaps at the gate."""
+    corr = register(model, x, cameras, targets, rcfg)
+    out = {}
+    for side in ("left_wing", "right_wing"):
+        sel = corr.group == GROUP_INDEX[side]
+        n = int(sel.sum())
+        off = np.abs(corr.offset_px[sel])
+        expected = rcfg.max_points_per_group * 0.5 * sum(t is not None for t in targets)
+        missing = max(expected - n, 0.0)
+        out[side] = float((off.sum() + missing * rcfg.search_px) / max(n + missing, 1))
+    return out
+
+
+def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackConfig
+                  ) -> tuple[np.ndarray, FlyShape]:
+    """The first frame's state from the recording's init points, wing rotation resolved."""
+    if rec.init_points is None:
+        raise RecordingError(
+            f"{rec.path}: has no init_points; expected init_points.csv with the six points "
+            "of the first frame"
+        )
+    X = triangulate_init_points(rec.cameras, rec.init_points, source=f"{rec.path} init points")
+    x0, shape = pose_from_landmarks(X, shape)
+    model = registration_model(shape)
+    best = {"left_wing": (np.inf, 0.0), "right_wing": (np.inf, 0.0)}
+    for psi in np.linspace(0.0, 2 * np.pi, cfg.wing_hypotheses, endpoint=False):
+        x, _ = pose_from_landmarks(X, shape.scaled(1.0), psi_left=psi, psi_right=psi)
+        x[:3] = x0[:3]
+        costs = _wing_costs(model, x, rec.cameras, targets, cfg.register)
+        for side, c in costs.items():
+            if c < best[side][0]:
+                best[side] = (c, psi)
+    x, _ = pose_from_landmarks(X, shape.scaled(1.0), psi_left=best["left_wing"][1],
+                               psi_right=best["right_wing"][1])
+    x[:3] = x0[:3]
+    return x, shape
+
+
+def _silhouette_iou(model: FlyModel, x: np.ndarray, cameras, targets) -> np.ndarray:
+    out = np.full(len(cameras), np.nan)
+    for c, (cam, t) in enumerate(zip(cameras, targets, strict=True)):
+        if t is None:
+            continue
+        X0, Y0, X1, Y1 = t.box
+        sil = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
+        for part in ("body", "head", "left_wing", "right_wing"):
+            render_rings(model.world_rings(x, part), cam, sil, box=t.box,
+                         closed_outline=model.parts[part].closed_outline, antialias=False)
+        m = sil > 0
+        f = t.fg > 0.5
+        union = np.count_nonzero(m | f)
+        out[c] = np.count_nonzero(m & f) / union if union else np.nan
+    return out
+
+
+def track_recording(rec: Recording, *, frames: range | None = None,
+                    prior: MotionDatabase | None = None, config: TrackConfig | None = None,
+                    shape: FlyShape | None = None, initial: np.ndarray | None = None,
+                    progress=None) -> TrackResult:
+    """Track a recording; ``initial`` (15,) overrides the init points when given.
+
+    An exception while tracking (a corrupt frame) ends the tracking early: the frames done
+    so far are returned with ``message`` saying why.
+    """
+    cfg = config or TrackConfig()
+    frames = frames if frames is not None else range(rec.first_frame, rec.n_frames)
+    segs = make_segmenters(rec, cfg.segment)
+    cams = rec.cameras
+    n_cam = len(cams)
+    dt = 1.0 / rec.fps
+    Q = process_noise(cfg.filter, dt)
+    states, covs, res, ncorr, ious, status, iters, used = [], [], [], [], [], [], [], []
+    timing = {"read_wait": 0.0, "segment": 0.0, "predict": 0.0, "register+update": 0.0,
+              "quality": 0.0}
+    model = None
+    P = None
+    run_predicted = 0
+    message = ""
+    done = []
+    t_wait = time.perf_counter()
+    try:
+        for k, imgs in iter_frames(rec, frames, workers=cfg.read_workers):
+            t0 = time.perf_counter()
+            timing["read_wait"] += t0 - t_wait
+            sg = [s(img) for s, img in zip(segs, imgs, strict=True)]
+            targets = prepare_targets(sg, search_px=cfg.register.search_px)
+            t1 = time.perf_counter()
+            timing["segment"] += t1 - t0
+            prior_used = False
+            if model is None:
+                if initial is not None:
+                    x_pred, shape = np.asarray(initial, float), shape or FlyShape()
+                else:
+                    x_pred, shape = initial_state(rec, targets, shape, cfg)
+                model = registration_model(shape)
+                P_pred = _initial_covariance(cfg)
+            else:
+                hist = np.array(states[-(prior.m if prior is not None else 2):])
+                if prior is not None and len(hist) >= prior.m:
+                    x_pred, prior_used = prior.predict(hist)
+                elif len(states) >= 2:
+                    x_pred = constant_velocity(states[-2], states[-1])
+                else:
+                    x_pred = states[-1]
+                P_pred = P + Q
+            t2 = time.perf_counter()
+            timing["predict"] += t2 - t1
+
+            def correspond(x, targets=targets):
+                return register(model, x, cams, targets, cfg.register)
+
+            upd = update(model, x_pred, P_pred, correspond, cfg.filter)
+            t3 = time.perf_counter()
+            timing["register+update"] += t3 - t2
+            nc = upd.corr.per_camera(n_cam)
+            if len(upd.corr) < cfg.filter.min_correspondences or (nc > 0).sum() < 2:
+                x, P = x_pred, P_pred
+                run_predicted += 1
+                st = "lost" if run_predicted > cfg.max_predicted else "predicted"
+                iou = np.full(n_cam, np.nan)
+                rpx = float("nan")
+            else:
+                x, P = upd.x, upd.P
+                run_predicted = 0
+                iou = _silhouette_iou(model, x, cams, targets)
+                rpx = upd.residual_px
+                bad = rpx > cfg.poor_residual_px or np.nanmean(iou) < cfg.poor_iou
+                st = "poor_fit" if bad else "ok"
+            timing["quality"] += time.perf_counter() - t3
+            states.append(x)
+            covs.append(P)
+            res.append(rpx)
+            ncorr.append(nc)
+            ious.append(iou)
+            status.append(st)
+            iters.append(upd.iterations)
+            used.append(prior_used)
+            done.append(k)
+            if progress is not None:
+                progress(1)
+            t_wait = time.perf_counter()
+    except RecordingError as exc:
+        if not done:
+            raise
+        message = f"stopped after frame {done[-1]}: {exc}"
+    return TrackResult(
+        frames=np.asarray(done, int), fps=rec.fps,
+        state=np.asarray(states).reshape(-1, 15), covariance=np.asarray(covs).reshape(-1, 15, 15),
+        residual_px=np.asarray(res, float), correspondences=np.asarray(ncorr).reshape(-1, n_cam),
+        iou=np.asarray(ious).reshape(-1, n_cam), status=status, iterations=np.asarray(iters),
+        used_prior=np.asarray(used, bool), shape=shape if shape is not None else FlyShape(),
+        camera_names=rec.camera_names, timing=timing, message=message,
+    )

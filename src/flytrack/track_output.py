@@ -1,0 +1,70 @@
+"""Writing a tracked recording: pose.csv, track.h5 and kinematics.csv (DESIGN.md names).
+
+Every file is written under a temporary name and renamed, so a result is whole or absent.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .io import atomic_path
+from .kinematics import KINEMATICS_COLUMNS, pose_kinematics
+from .segment_report import check_outputs
+from .synth import POSE_COLUMNS, write_table
+from .track import TrackResult
+
+__all__ = ["OUTPUTS", "POSE_FILE_COLUMNS", "write_track"]
+
+POSE_FILE_COLUMNS = POSE_COLUMNS + ("residual_px", "status")
+OUTPUTS = ("pose.csv", "track.h5", "kinematics.csv")
+
+
+def write_track(result: TrackResult, out: str | Path, *, up=(0.0, 0.0, 1.0),
+                options: dict | None = None, overwrite: bool = False) -> dict[str, Path]:
+    """Write the three result files of a track into folder ``out``; return their paths."""
+    import h5py
+
+    out = Path(out)
+    check_outputs(out, OUTPUTS, overwrite=overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    n = result.n
+    times = result.frames / result.fps
+    data = {"frame": result.frames, "time_s": times}
+    for i, c in enumerate(POSE_COLUMNS[2:]):
+        data[c] = result.state[:, i] if n else np.zeros(0)
+    data["residual_px"] = result.residual_px
+    data["status"] = np.asarray(result.status, dtype=object)
+    write_table(out / "pose.csv", POSE_FILE_COLUMNS, data)
+    first = int(result.frames[0]) if n else 0
+    kin_states = result.state.copy()
+    bad = np.array([s in ("lost",) for s in result.status], bool)
+    kin_states[bad] = np.nan
+    kin = pose_kinematics(kin_states, result.fps, first_frame=first, up=up) if n else {
+        c: np.zeros(0) for c in KINEMATICS_COLUMNS}
+    kin["frame"] = result.frames
+    kin["time_s"] = times
+    write_table(out / "kinematics.csv", KINEMATICS_COLUMNS, kin)
+    with atomic_path(out / "track.h5") as tmp:
+        with h5py.File(tmp, "w") as f:
+            f.create_dataset("frame", data=result.frames)
+            f.create_dataset("state", data=result.state, compression="gzip")
+            f.create_dataset("covariance", data=result.covariance, compression="gzip")
+            f.create_dataset("residual_px", data=result.residual_px)
+            f.create_dataset("correspondences", data=result.correspondences)
+            f.create_dataset("silhouette_iou", data=result.iou)
+            f.create_dataset("iterations", data=result.iterations)
+            f.create_dataset("used_prior", data=result.used_prior)
+            f.create_dataset("status", data=np.asarray(result.status, dtype="S"))
+            f.attrs["cameras"] = json.dumps(result.camera_names)
+            f.attrs["fps"] = result.fps
+            f.attrs["shape"] = json.dumps(asdict(result.shape))
+            f.attrs["flytrack_version"] = __version__
+            f.attrs["options"] = json.dumps(options or {}, default=str)
+            f.attrs["message"] = result.message
+            f.attrs["state_layout"] = "T(3) Qb(4) Qlw(4) Qrw(4), quaternions x y z w"
+    return {name: out / name for name in OUTPUTS}
