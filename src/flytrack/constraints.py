@@ -18,16 +18,15 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .model import FlyModel, normalize_state, rotation_matrices, split_state
+from .model import FlyModel, align_state, normalize_state, rotation_matrices
 
 __all__ = ["project", "roll_symmetry", "roll_asymmetry"]
 
 
 def _transverse_angles(p: np.ndarray):
     """Angles in the body's transverse (y, z) plane of the two wing vectors (A1-A2)."""
-    _, _, qlw, qrw = split_state(p)
-    RL = rotation_matrices(qlw)  # wing -> body
-    RR = rotation_matrices(qrw)
+    R = rotation_matrices(np.asarray(p)[..., 7:15].reshape(p.shape[:-1] + (2, 4)))
+    RL, RR = R[..., 0, :, :], R[..., 1, :, :]  # wing -> body
     vL = RL[..., :, 1]  # V_L = Y^lw, tip -> hinge, in body coordinates
     vR = -RR[..., :, 1]  # V_R = -Y^rw
     aL = np.arctan2(vL[..., 2], vL[..., 1])
@@ -46,54 +45,67 @@ def roll_asymmetry(p) -> np.ndarray:
     returned, in (-pi/2, pi/2].
     """
     aL, aR, _ = _transverse_angles(np.asarray(p, float))
+    return _roll_from_angles(aL, aR)
+
+
+def _roll_from_angles(aL, aR):
     d = (aL + aR - np.pi) / 2.0
     return (d + np.pi / 2) % np.pi - np.pi / 2
 
 
 def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Rotations (S, 3, 3) minimising sum |dst - R src|^2 about the origin (no translation)."""
-    H = np.einsum("spi,spj->sij", src, dst)
+    H = np.swapaxes(src, 1, 2) @ dst  # sum_p src_p dst_p^T, (S, 3, 3)
     U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("sij,sjk->sik", U, Vt)))
-    D = np.zeros_like(H)
-    D[:, 0, 0] = 1.0
-    D[:, 1, 1] = 1.0
-    D[:, 2, 2] = d
-    return np.einsum("sji,sjk,slk->sil", Vt, D, U)
+    V = np.swapaxes(Vt, 1, 2)
+    Ut = np.swapaxes(U, 1, 2)
+    d = np.sign(np.linalg.det(V @ Ut))
+    V[:, :, 2] *= d[:, None]  # V diag(1, 1, d): a proper rotation
+    return V @ Ut
 
 
-def roll_symmetry(p, model: FlyModel, *, min_projection: float = 0.2) -> np.ndarray:
+def roll_symmetry(p, model: FlyModel, *, min_projection: float = 0.2,
+                  passes: int = 2) -> np.ndarray:
     """Constraint ``w2``: roll the body to wing symmetry and keep the wings in place (A4-A6).
 
-    Where a wing lies almost along the body axis (its transverse projection shorter than
-    ``min_projection``) the symmetry says nothing and the state is left as it is.
+    Rolling the body moves the hinges, so the wings re-solved by A6 are a little off the
+    symmetry again; ``passes`` repeats the step (each leaves about a quarter of the
+    asymmetry). Where a wing lies almost along the body axis (its transverse projection
+    shorter than ``min_projection``) the symmetry says nothing and the state is left as is.
     """
     p = np.asarray(p, dtype=float)
     single = p.ndim == 1
     P = np.atleast_2d(p).copy()
-    rho = roll_asymmetry(P)
-    _, _, strength = _transverse_angles(P)
+    for _ in range(passes):
+        P = _roll_step(P, model, min_projection)
+    return P[0] if single else P
+
+
+def _roll_step(P: np.ndarray, model: FlyModel, min_projection: float) -> np.ndarray:
+    aL, aR, strength = _transverse_angles(P)
+    rho = _roll_from_angles(aL, aR)
     rho = np.where(strength >= min_projection, rho, 0.0)
-    T, qb, qlw, qrw = split_state(P)
-    Rb = rotation_matrices(qb)
+    Rall = rotation_matrices(P[:, 3:].reshape(-1, 3, 4))  # body, left, right: one call
+    Rb = Rall[:, 0]
     # A4-A5: rotate about the body's own x axis through T: Rb' = Rb Rx(rho), T unchanged
     Rx = Rotation.from_rotvec(np.outer(rho, [1.0, 0.0, 0.0])).as_matrix()
-    Rb_new = np.einsum("sij,sjk->sik", Rb, Rx)
+    Rb_new = Rb @ Rx
     out = P.copy()
-    out[:, 3:7] = Rotation.from_matrix(Rb_new).as_quat()
+    new_R = [Rb_new]
     # A6: wing joints that keep each wing's points where they were, body fixed
-    for side, sl in (("left_wing", slice(7, 11)), ("right_wing", slice(11, 15))):
-        X = model.parts[side].points  # (K, 3) wing frame
-        Rw = rotation_matrices(P[:, sl])
+    for i, (side, _sl) in enumerate((("left_wing", slice(7, 11)), ("right_wing", slice(11, 15))),
+                                   start=1):
+        X = model.parts[side].points[::8]  # a dozen outline points fix a rotation
+        Rw = Rall[:, i]
         hinge = model.hinges[side]
-        world_old = np.einsum("sij,sjk,pk->spi", Rb, Rw, X) + np.einsum("sij,j->si", Rb,
-                                                                         hinge)[:, None]
+        # the wing's points relative to T, in the world: Rb (Rw X + T_bw)
+        world_old = (X @ np.swapaxes(Rw, 1, 2) + hinge) @ np.swapaxes(Rb, 1, 2)
         # targets in the new body frame, about the hinge: Rb'^T (X* - T) - T_bw
-        target = np.einsum("sji,spj->spi", Rb_new, world_old) - hinge
-        Rw_new = _kabsch(np.broadcast_to(X, target.shape), target)
-        out[:, sl] = Rotation.from_matrix(Rw_new).as_quat()
-    out = normalize_state(out)
-    return out[0] if single else out
+        target = world_old @ Rb_new - hinge
+        new_R.append(_kabsch(np.broadcast_to(X, target.shape), target))
+    quats = Rotation.from_matrix(np.concatenate(new_R)).as_quat().reshape(3, -1, 4)
+    out[:, 3:7], out[:, 7:11], out[:, 11:15] = quats
+    return align_state(normalize_state(out), P)
 
 
 def project(p, model: FlyModel, *, roll: bool = True) -> np.ndarray:

@@ -32,7 +32,7 @@ import scipy.linalg
 
 from .constraints import project
 from .model import FlyModel
-from .register import Correspondences, residuals
+from .register import Correspondences, residuals, world_points
 
 __all__ = ["FilterConfig", "UpdateResult", "process_noise", "update"]
 
@@ -49,14 +49,15 @@ class FilterConfig:
 
     accel_mm_s2: float = 2.0e5
     body_accel_rad_s2: float = 4.0e4
-    wing_accel_rad_s2: float = 3.0e6
+    wing_accel_rad_s2: float = 1.0e7
     min_sigma_mm: float = 0.004
     min_sigma_body_rad: float = 0.004
     min_sigma_wing_rad: float = 0.02
     pixel_sigma: float = 1.0
     huber_k: float = 2.0
     iterations: int = 5
-    tol: float = 1e-4
+    full_every: int = 3
+    tol_px: float = 0.15
     spread: float = float(np.sqrt(3.0))
     roll_constraint: bool = True
     min_correspondences: int = 20
@@ -85,6 +86,14 @@ class UpdateResult:
     history: list = field(default_factory=list)
 
 
+def _landmark_points(model: FlyModel) -> tuple[np.ndarray, np.ndarray]:
+    """(group, local point) of head, tail and both wing tips, for convergence checks."""
+    sh = model.shape
+    group = np.array([0, 0, 1, 2])
+    local = np.stack([sh.head_tip, sh.tail, sh.wing_tip("left_wing"), sh.wing_tip("right_wing")])
+    return group, local
+
+
 def _sigma_residuals(model: FlyModel, x: np.ndarray, S: np.ndarray, corr: Correspondences,
                      c: float, roll: bool):
     n = len(x)
@@ -96,11 +105,15 @@ def _sigma_residuals(model: FlyModel, x: np.ndarray, S: np.ndarray, corr: Corres
 
 
 def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
-           correspond: Callable[[np.ndarray], Correspondences], cfg: FilterConfig | None = None
+           correspond: Callable[[np.ndarray], Correspondences], cfg: FilterConfig | None = None,
+           refine: Callable[[np.ndarray, Correspondences], Correspondences] | None = None
            ) -> UpdateResult:
     """Iterated SPKF measurement update of a predicted state.
 
-    ``correspond(x)`` registers the model at state x and returns its correspondences.
+    ``correspond(x)`` registers the model at state x and returns its correspondences;
+    ``refine(x, corr)``, when given, searches the edges of the same model points again
+    from x (cheap) and is used between full registrations (every ``full_every``-th
+    iteration is a full one).
     """
     cfg = cfg or FilterConfig()
     x_pred = project(x_pred, model, roll=cfg.roll_constraint)
@@ -111,8 +124,11 @@ def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
     hist = []
     converged = False
     it = 0
-    for it in range(1, cfg.iterations + 1):
-        corr = correspond(x)
+    for it in range(1, cfg.iterations + 1):  # noqa: B007 (it is reported)
+        if refine is None or (it - 1) % cfg.full_every == 0 or not len(corr):
+            corr = correspond(x)
+        else:
+            corr = refine(x, corr)
         if len(corr) < cfg.min_correspondences:
             break
         r0 = residuals(model, x[None], corr)[0]  # (M, 3), mm
@@ -127,10 +143,13 @@ def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
         innov = -r0.ravel() - D @ delta  # z - h(x_i) - H (x- - x_i)
         step = scipy.linalg.solve(A, DtR @ innov, assume_a="pos")
         x_new = project(x_pred + S @ step, model, roll=cfg.roll_constraint)
-        change = float(np.abs(x_new - x).max())
+        # converged when no landmark (head, tail, hinges, tips) moves by tol_px pixels
+        lm = world_points(model, np.stack([x, x_new]), *_landmark_points(model))
+        change = float(np.linalg.norm(lm[1] - lm[0], axis=1).max()
+                       / np.median(corr.mm_per_px))
         x = x_new
         hist.append((len(corr), float(np.median(np.abs(corr.offset_px))), change))
-        if change < cfg.tol:
+        if change < cfg.tol_px:
             converged = True
             break
     P = S @ scipy.linalg.solve(A, S.T, assume_a="pos")

@@ -71,15 +71,20 @@ def _wing_rotation(u_body: np.ndarray, side: str, psi: float = 0.0) -> np.ndarra
 
 
 def pose_from_landmarks(X: dict[str, np.ndarray], shape: FlyShape | None = None, *,
-                        psi_left: float = 0.0, psi_right: float = 0.0
+                        psi_left: float = 0.0, psi_right: float = 0.0, rescale: bool = True
                         ) -> tuple[np.ndarray, FlyShape]:
-    """State (15,) and shape (scaled to the clicked length) from six world points."""
+    """State (15,) and shape from six world points.
+
+    The shape is scaled to the clicked body length unless ``rescale`` is False; ``psi_*``
+    turn each wing's chord about its span.
+    """
     shape = shape or FlyShape()
     head, tail = X["head"], X["tail"]
     length = float(np.linalg.norm(head - tail))
     if not length > 0:
         raise RecordingError("init points: head and tail coincide; cannot find the body axis")
-    shape = shape.scaled(length / shape.length)
+    if rescale:
+        shape = shape.scaled(length / shape.length)
     x = (head - tail) / length
     lr = X["right_hinge"] - X["left_hinge"]
     y = lr - (lr @ x) * x
@@ -103,4 +108,4 @@ def pose_from_landmarks(X: dict[str, np.ndarray], shape: FlyShape | None = None,
 
 def registration_model(shape: FlyShape) -> FlyModel:
     """The densely sampled model the tracker registers (occluding contours need density)."""
-    return FlyModel(shape, n_u=32, n_v=32, n_wing=96)
+    return FlyModel(shape, n_u=24, n_v=24, n_wing=64)

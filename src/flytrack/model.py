@@ -35,6 +35,7 @@ __all__ = [
     "split_state",
     "make_state",
     "normalize_state",
+    "align_state",
 ]
 
 STATE_SIZE = 15
@@ -72,14 +73,29 @@ def identity_state() -> np.ndarray:
     return make_state([0.0, 0.0, 0.0], q, q, q)
 
 
+QUAT_SLICES = (slice(3, 7), slice(7, 11), slice(11, 15))
+
+
 def normalize_state(p) -> np.ndarray:
-    """Constraint ``w1`` of the paper: every quaternion to unit length, scalar >= 0."""
+    """Constraint ``w1`` of the paper: every quaternion to unit length.
+
+    Signs are kept (q and -q are the same rotation): a filter's sigma points must stay on
+    the same side as their mean; see :func:`align_state`.
+    """
     p = check_state(p).copy()
-    for s in (slice(3, 7), slice(7, 11), slice(11, 15)):
+    for s in QUAT_SLICES:
         q = p[..., s]
-        q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-        q = np.where(q[..., 3:4] < 0, -q, q)
-        p[..., s] = q
+        p[..., s] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return p
+
+
+def align_state(p, ref) -> np.ndarray:
+    """``p`` with each quaternion's sign chosen to lie on ``ref``'s side (dot >= 0)."""
+    p = check_state(p).copy()
+    ref = check_state(ref, "reference pose")
+    for s in QUAT_SLICES:
+        dot = np.sum(p[..., s] * ref[..., s], axis=-1, keepdims=True)
+        p[..., s] = np.where(dot < 0, -p[..., s], p[..., s])
     return p
 
 
@@ -382,10 +398,10 @@ class FlyModel:
         X = np.asarray(points_local, dtype=float)
         if part in WING_SIDES:
             Rw = rotation_matrices(qlw if part == "left_wing" else qrw)
-            X = np.einsum("...ij,pj->...pi", Rw, X) + self.hinges[part]
-            Xb = np.einsum("...ij,...pj->...pi", Rb, X)
+            X = X @ np.swapaxes(Rw, -1, -2) + self.hinges[part]
+            Xb = X @ np.swapaxes(Rb, -1, -2)
         elif part in ("body", "head"):
-            Xb = np.einsum("...ij,pj->...pi", Rb, X)
+            Xb = X @ np.swapaxes(Rb, -1, -2)
         else:
             raise InputError(f"Expected part one of {PARTS}, got {part!r}")
         return Xb + T[..., None, :]

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from .errors import InputError, RecordingError
-from .model import normalize_state
+from .model import align_state, normalize_state
 
 __all__ = ["MotionDatabase", "constant_velocity", "default_database", "read_pose_csv"]
 
@@ -56,7 +56,7 @@ def constant_velocity(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
     for s in (slice(7, 11), slice(11, 15)):
         w0, w1 = _rot(prev[s]), _rot(cur[s])
         out[s] = ((w1 * w0.inv()) * w1).as_quat()[0]
-    return normalize_state(out)
+    return align_state(normalize_state(out), cur)
 
 
 def _aligned(q: np.ndarray) -> np.ndarray:
@@ -232,7 +232,7 @@ class MotionDatabase:
             out[3:7] = (bc * (b0.inv() * b1)).as_quat()[0]
             dT = b0.inv().apply(seq[j + 1, :3] - seq[j, :3])[0]
             out[:3] = cur[:3] + bc.apply(dT)[0]
-        return normalize_state(out), True
+        return align_state(normalize_state(out), cur), True
 
 
 def read_pose_csv(path: str | Path) -> np.ndarray:

@@ -23,11 +23,12 @@ import cv2
 import numpy as np
 
 from .camera import Camera, point_ray_residual
-from .model import FlyModel, rotation_matrices, split_state
+from .model import FlyModel, rotation_matrices
 from .render import render_rings
 from .segment import Segmentation
 
-__all__ = ["GROUPS", "Correspondences", "RegisterConfig", "register", "residuals"]
+__all__ = ["GROUPS", "Correspondences", "RegisterConfig", "register", "research",
+           "residuals"]
 
 #: part groups registered together, and which model parts draw each
 GROUPS = {"body": ("body", "head"), "left_wing": ("left_wing",), "right_wing": ("right_wing",)}
@@ -38,7 +39,7 @@ GROUP_INDEX = {g: i for i, g in enumerate(GROUPS)}
 class RegisterConfig:
     """Options of the registration. Lengths in pixels unless said otherwise."""
 
-    search_px: float = 10.0
+    search_px: float = 15.0
     step_px: float = 1.0
     on_contour_px: float = 0.9
     max_points_per_group: int = 120
@@ -66,6 +67,7 @@ class Correspondences:
     offset_px: np.ndarray
     model_px: np.ndarray
     edge_px: np.ndarray
+    normal_px: np.ndarray
 
     def __len__(self) -> int:
         return len(self.group)
@@ -76,7 +78,7 @@ class Correspondences:
         z2 = np.zeros((0, 2))
         zi = np.zeros(0, int)
         z = np.zeros(0)
-        return Correspondences(zi, z3, z3, z3, zi, z, z, z2, z2)
+        return Correspondences(zi, z3, z3, z3, zi, z, z, z2, z2, z2)
 
     @staticmethod
     def concatenate(items: list[Correspondences]) -> Correspondences:
@@ -97,15 +99,15 @@ class Correspondences:
 def world_points(model: FlyModel, poses: np.ndarray, group: np.ndarray,
                  local: np.ndarray) -> np.ndarray:
     """World positions (S, M, 3) of M correspondence points for S poses (S, 15)."""
-    T, qb, qlw, qrw = split_state(poses)
-    Rb = rotation_matrices(qb)  # (S, 3, 3)
+    T = poses[:, :3]
+    R = rotation_matrices(poses[:, 3:].reshape(-1, 3, 4))  # one call: (S, 3, 3, 3)
+    Rb = R[:, 0]
     X = np.broadcast_to(local, (len(poses),) + local.shape).copy()
-    for g, q, side in ((1, qlw, "left_wing"), (2, qrw, "right_wing")):
+    for g, side in ((1, "left_wing"), (2, "right_wing")):
         sel = group == g
         if sel.any():
-            Rw = rotation_matrices(q)
-            X[:, sel] = np.einsum("sij,pj->spi", Rw, local[sel]) + model.hinges[side]
-    return np.einsum("sij,spj->spi", Rb, X) + T[:, None, :]
+            X[:, sel] = local[sel] @ np.swapaxes(R[:, g], 1, 2) + model.hinges[side]
+    return X @ np.swapaxes(Rb, 1, 2) + T[:, None, :]
 
 
 def residuals(model: FlyModel, poses: np.ndarray, corr: Correspondences) -> np.ndarray:
@@ -190,6 +192,15 @@ def _pose_geometry(model: FlyModel, pose: np.ndarray) -> _PoseGeometry:
     return _PoseGeometry(local, world, rings)
 
 
+def _over(mask: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """True where pixels (K, 2) (box coordinates) fall on a True pixel of ``mask``."""
+    q = np.round(px).astype(int)
+    inb = (q[:, 0] >= 0) & (q[:, 0] < mask.shape[1]) & (q[:, 1] >= 0) & (q[:, 1] < mask.shape[0])
+    out = np.zeros(len(q), bool)
+    out[inb] = mask[q[inb, 1], q[inb, 0]]
+    return out
+
+
 def _register_group(model: FlyModel, geo: _PoseGeometry, camera: Camera, cam_index: int,
                     group: str, target: np.ndarray, target_box, exclude: np.ndarray | None,
                     cfg: RegisterConfig, mm_scale: float) -> Correspondences:
@@ -265,13 +276,7 @@ def _register_group(model: FlyModel, geo: _PoseGeometry, camera: Camera, cam_ind
                            nrm.astype(np.float32), search=cfg.search_px, step=cfg.step_px)
     good = np.isfinite(offset)
     if exclude is not None and good.any():
-        # wing points over the body's image are not wing edges
-        q = np.round(start - [tx0, ty0]).astype(int)
-        inb = (q[:, 0] >= 0) & (q[:, 0] < exclude.shape[1]) & (q[:, 1] >= 0) & (
-            q[:, 1] < exclude.shape[0])
-        over = np.zeros(len(q), bool)
-        over[inb] = exclude[q[inb, 1], q[inb, 0]]
-        good &= ~over
+        good &= ~_over(exclude, start - [tx0, ty0])  # wing points over the body's image
     if not good.any():
         return Correspondences.empty()
     on, start, nrm, offset = on[good], start[good], nrm[good], offset[good]
@@ -286,7 +291,7 @@ def _register_group(model: FlyModel, geo: _PoseGeometry, camera: Camera, cam_ind
     return Correspondences(
         group=np.full(len(on), gi), local=local[on], n=n, m=m,
         camera=np.full(len(on), cam_index), mm_per_px=depth * mm_scale, offset_px=offset,
-        model_px=start, edge_px=edge,
+        model_px=start, edge_px=edge, normal_px=nrm,
     )
 
 
@@ -324,20 +329,78 @@ def prepare_targets(segs: list[Segmentation], *, search_px: float) -> list[_Targ
 
 
 def register(model: FlyModel, pose: np.ndarray, cameras: list[Camera], targets,
-             cfg: RegisterConfig | None = None) -> Correspondences:
-    """All correspondences of a pose against prepared targets (one per camera, or None)."""
+             cfg: RegisterConfig | None = None, *,
+             reuse_wings: Correspondences | None = None) -> Correspondences:
+    """All correspondences of a pose against prepared targets (one per camera, or None).
+
+    ``reuse_wings``: earlier correspondences whose wing points are searched again from
+    this pose (:func:`research`) instead of re-rendered. A wing is a planar outline, so its
+    silhouette's points stay its outline's points as it moves; the body's occluding
+    contour slides over its surface as it turns, so the body is always registered anew.
+    """
     cfg = cfg or RegisterConfig()
     geo = _pose_geometry(model, np.asarray(pose, float))
     items = []
+    groups = list(GROUPS)
+    if reuse_wings is not None and len(reuse_wings):
+        wings = reuse_wings.select(reuse_wings.group != GROUP_INDEX["body"])
+        items.append(research(model, pose, cameras, targets, wings, cfg))
+        groups = ["body"]
     for c, (cam, tgt) in enumerate(zip(cameras, targets, strict=True)):
         if tgt is None:
             continue
         scale = 1.0 / cam.K[0, 0]
-        for group in GROUPS:
+        for group in groups:
             if group == "body":
                 items.append(_register_group(model, geo, cam, c, group, tgt.body, tgt.box,
                                              None, cfg, scale))
             else:
                 items.append(_register_group(model, geo, cam, c, group, tgt.fg, tgt.box,
                                              tgt.body_bool, cfg, scale))
+    return Correspondences.concatenate(items)
+
+
+def research(model: FlyModel, pose: np.ndarray, cameras: list[Camera], targets,
+             corr: Correspondences, cfg: RegisterConfig | None = None) -> Correspondences:
+    """The same model points as ``corr``, their edges searched again from ``pose``.
+
+    The cheap half of :func:`register`: no rendering or contour; each point's projection
+    at the new pose is searched along its previous normal. Between two full registrations
+    the occluding contour's points barely change, so this is what an ICP iteration needs.
+    """
+    cfg = cfg or RegisterConfig()
+    if not len(corr):
+        return corr
+    X = world_points(model, np.asarray(pose, float)[None], corr.group, corr.local)[0]
+    items = []
+    for c, (cam, tgt) in enumerate(zip(cameras, targets, strict=True)):
+        sel_c = corr.camera == c
+        if tgt is None or not sel_c.any():
+            continue
+        for g in range(len(GROUPS)):
+            sel = np.flatnonzero(sel_c & (corr.group == g))
+            if sel.size == 0:
+                continue
+            target = tgt.body if g == 0 else tgt.fg
+            px = cam.project(X[sel])
+            nrm = corr.normal_px[sel]
+            tx0, ty0 = tgt.box[:2]
+            offset = _search_edges(target, (px - [tx0, ty0]).astype(np.float32),
+                                   nrm.astype(np.float32), search=cfg.search_px,
+                                   step=cfg.step_px)
+            good = np.isfinite(offset)
+            if g != 0:
+                good &= ~_over(tgt.body_bool, px - [tx0, ty0])
+            if not good.any():
+                continue
+            med = np.median(offset[good])
+            mad = 1.4826 * np.median(np.abs(offset[good] - med))
+            good &= np.abs(offset - med) <= max(cfg.min_gate_px, cfg.outlier_mad * mad)
+            sel, px, nrm, offset = sel[good], px[good], nrm[good], offset[good]
+            edge = px + offset[:, None] * nrm
+            n, m = cam.rays(edge)
+            items.append(Correspondences(
+                group=corr.group[sel], local=corr.local[sel], n=n, m=m, camera=corr.camera[sel],
+                mm_per_px=cam.depth(X[sel]) / cam.K[0, 0], offset_px=offset, model_px=px,
+                edge_px=edge, normal_px=nrm))
     return Correspondences.concatenate(items)

@@ -14,7 +14,7 @@ Frames are decoded ahead in threads while the tracker works. Every frame gets a 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -41,6 +41,7 @@ class TrackConfig:
     register: RegisterConfig = field(default_factory=RegisterConfig)
     segment: SegmentConfig = field(default_factory=SegmentConfig)
     wing_hypotheses: int = 8
+    init_iterations: int = 15
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
@@ -96,26 +97,37 @@ def _wing_costs(model: FlyModel, x: np.ndarray, cameras, targets, rcfg) -> dict[
 
 def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackConfig
                   ) -> tuple[np.ndarray, FlyShape]:
-    """The first frame's state from the recording's init points, wing rotation resolved."""
+    """The first frame's state from the recording's init points, wing rotation resolved.
+
+    Points give each wing's span but not its rotation about the span. Each of
+    ``wing_hypotheses`` rotations is fitted to the first frame (a short filter update from
+    the clicked pose) and each wing keeps the rotation whose fit matches its silhouette
+    best.
+    """
     if rec.init_points is None:
         raise RecordingError(
             f"{rec.path}: has no init_points; expected init_points.csv with the six points "
             "of the first frame"
         )
     X = triangulate_init_points(rec.cameras, rec.init_points, source=f"{rec.path} init points")
-    x0, shape = pose_from_landmarks(X, shape)
+    _, shape = pose_from_landmarks(X, shape)
     model = registration_model(shape)
-    best = {"left_wing": (np.inf, 0.0), "right_wing": (np.inf, 0.0)}
+    P0 = _initial_covariance(cfg)
+    quick = replace(cfg.filter, iterations=4, full_every=1, roll_constraint=False)
+
+    def correspond(x):
+        return register(model, x, rec.cameras, targets, cfg.register)
+
+    best = {"left_wing": (np.inf, None), "right_wing": (np.inf, None)}
     for psi in np.linspace(0.0, 2 * np.pi, cfg.wing_hypotheses, endpoint=False):
-        x, _ = pose_from_landmarks(X, shape.scaled(1.0), psi_left=psi, psi_right=psi)
-        x[:3] = x0[:3]
-        costs = _wing_costs(model, x, rec.cameras, targets, cfg.register)
+        x, _ = pose_from_landmarks(X, shape, psi_left=psi, psi_right=psi, rescale=False)
+        fit = update(model, x, P0, correspond, quick).x
+        costs = _wing_costs(model, fit, rec.cameras, targets, cfg.register)
         for side, c in costs.items():
             if c < best[side][0]:
-                best[side] = (c, psi)
-    x, _ = pose_from_landmarks(X, shape.scaled(1.0), psi_left=best["left_wing"][1],
-                               psi_right=best["right_wing"][1])
-    x[:3] = x0[:3]
+                best[side] = (c, fit)
+    x = best["left_wing"][1].copy()
+    x[11:15] = best["right_wing"][1][11:15]
     return x, shape
 
 
@@ -153,7 +165,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     dt = 1.0 / rec.fps
     Q = process_noise(cfg.filter, dt)
     states, covs, res, ncorr, ious, status, iters, used = [], [], [], [], [], [], [], []
-    timing = {"read_wait": 0.0, "segment": 0.0, "predict": 0.0, "register+update": 0.0,
+    timing = {"read wait": 0.0, "segment": 0.0, "predict": 0.0, "register+update": 0.0,
               "quality": 0.0}
     model = None
     P = None
@@ -164,7 +176,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     try:
         for k, imgs in iter_frames(rec, frames, workers=cfg.read_workers):
             t0 = time.perf_counter()
-            timing["read_wait"] += t0 - t_wait
+            timing["read wait"] += t0 - t_wait
             sg = [s(img) for s, img in zip(segs, imgs, strict=True)]
             targets = prepare_targets(sg, search_px=cfg.register.search_px)
             t1 = time.perf_counter()
@@ -189,10 +201,16 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             t2 = time.perf_counter()
             timing["predict"] += t2 - t1
 
-            def correspond(x, targets=targets):
+            def correspond(x, targets=targets, model=model):
                 return register(model, x, cams, targets, cfg.register)
 
-            upd = update(model, x_pred, P_pred, correspond, cfg.filter)
+            def refine(x, corr, targets=targets, model=model):
+                return register(model, x, cams, targets, cfg.register, reuse_wings=corr)
+
+            first = not states
+            fcfg = cfg.filter if not first else replace(
+                cfg.filter, iterations=cfg.init_iterations, full_every=1)
+            upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
             t3 = time.perf_counter()
             timing["register+update"] += t3 - t2
             nc = upd.corr.per_camera(n_cam)

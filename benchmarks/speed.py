@@ -1,0 +1,51 @@
+"""End-to-end tracking speed: frames read, segmentation, prediction, registration + SPKF.
+
+Run: python benchmarks/speed.py [--frames 300] [--repeats 2]
+
+Tracks a synthetic voluntary take-off (3 cameras, 512 x 512, PNG frames on disk, read
+ahead in threads) and prints frames/s and the time per frame of each stage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from flytrack.io import load_recording
+from flytrack.prior import default_database
+from flytrack.synth import SynthConfig, synthesize
+from flytrack.track import track_recording
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=9501)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        rec_dir = Path(tmp) / "rec"
+        synthesize(rec_dir, SynthConfig(frames=args.frames, seed=args.seed, masks=False))
+        prior = default_database()
+        best = None
+        for _ in range(args.repeats):
+            rec = load_recording(rec_dir)
+            t0 = time.perf_counter()
+            r = track_recording(rec, prior=prior)
+            dt = time.perf_counter() - t0
+            if best is None or dt < best[0]:
+                best = (dt, r)
+    dt, r = best
+    print(f"track: {r.n} frames, 3 cameras, 512 x 512 PNG: {dt:.1f} s, {r.n / dt:.1f} frames/s "
+          f"(best of {args.repeats}); mean iterations {r.iterations.mean():.2f}")
+    print(f"{'stage':22s} {'ms/frame':>9s}")
+    for k, v in r.timing.items():
+        print(f"{k:22s} {1e3 * v / r.n:9.2f}")
+    other = dt - sum(r.timing.values())
+    print(f"{'other':22s} {1e3 * other / r.n:9.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,209 @@
+"""The tracker: registration, constraints, filter, motion prior, end to end."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from flytrack.constraints import roll_asymmetry, roll_symmetry
+from flytrack.errors import RecordingError
+from flytrack.filter import FilterConfig, update
+from flytrack.init import registration_model, triangulate_init_points
+from flytrack.io import load_recording
+from flytrack.kinematics import body_quaternion, wing_angles, wing_quaternion
+from flytrack.model import FlyModel, FlyShape, make_state
+from flytrack.prior import MotionDatabase, constant_velocity, default_database, read_pose_csv
+from flytrack.register import prepare_targets, register, residuals
+from flytrack.segment import make_segmenters
+from flytrack.synth import SynthConfig, make_trajectory, synthesize
+from flytrack.track import TrackConfig, track_recording
+
+MODEL = FlyModel()
+
+
+@pytest.fixture(scope="module")
+def clean_recording(tmp_path_factory):
+    """Noise-free, unblurred frames: registration at the truth must be near exact."""
+    out = tmp_path_factory.mktemp("clean") / "rec"
+    synthesize(out, SynthConfig(frames=12, size=320, fly_px=80.0, seed=31, noise=0.0,
+                                motion_blur=False, defocus=False, masks=False))
+    return out
+
+
+@pytest.fixture(scope="module")
+def flight_recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("flight") / "rec"
+    synthesize(out, SynthConfig(frames=48, size=320, fly_px=80.0, seed=32, masks=False))
+    return out
+
+
+def _targets(rec, k):
+    segs = make_segmenters(rec)
+    return prepare_targets([s(rec.frames[c][k]) for c, s in enumerate(segs)], search_px=10.0)
+
+
+def test_registration_at_the_true_pose_has_subpixel_residuals(clean_recording):
+    rec = load_recording(clean_recording)
+    truth = read_pose_csv(clean_recording / "truth.csv")
+    model = registration_model(FlyShape())
+    for k in (0, 11):
+        corr = register(model, truth[k], rec.cameras, _targets(rec, k))
+        assert len(corr) > 300
+        assert np.all(corr.per_camera(3) > 50)
+        assert set(np.unique(corr.group)) == {0, 1, 2}
+        r = np.linalg.norm(residuals(model, truth[k][None], corr)[0], axis=1) / corr.mm_per_px
+        assert np.median(r) < 0.5
+
+
+def test_update_converges_back_from_a_perturbed_pose(clean_recording):
+    rec = load_recording(clean_recording)
+    truth = read_pose_csv(clean_recording / "truth.csv")
+    model = registration_model(FlyShape())
+    targets = _targets(rec, 5)
+    x_true = truth[5]
+    rng = np.random.default_rng(0)
+    x0 = x_true.copy()
+    x0[:3] += rng.normal(size=3) / np.sqrt(3) * 0.1  # 0.1 mm
+    for s in (slice(3, 7), slice(7, 11), slice(11, 15)):  # each rotation off by 5 deg
+        axis = rng.normal(size=3)
+        dq = Rotation.from_rotvec(np.deg2rad(5) * axis / np.linalg.norm(axis))
+        x0[s] = (dq * Rotation.from_quat(x_true[s])).as_quat()
+    sig = np.r_[np.full(3, 0.1), np.full(4, np.deg2rad(5) / 2), np.full(8, np.deg2rad(5) / 2)]
+    P = np.diag(sig**2)
+    res = update(model, x0, P, lambda x: register(model, x, rec.cameras, targets),
+                 FilterConfig(iterations=10, full_every=1))
+    assert np.linalg.norm(res.x[:3] - x_true[:3]) < 0.02
+    for s in (slice(3, 7), slice(7, 11), slice(11, 15)):
+        err = (Rotation.from_quat(res.x[s]) * Rotation.from_quat(x_true[s]).inv()).magnitude()
+        assert np.rad2deg(err) < 1.5
+    assert res.residual_px < 0.8
+
+
+def _symmetric_pose(roll_deg, stroke, dev, psi):
+    qb = body_quaternion(0.3, np.deg2rad(20), np.deg2rad(roll_deg))
+    ql = wing_quaternion(np.deg2rad(stroke), np.deg2rad(dev), np.deg2rad(psi), "left_wing")
+    qr = wing_quaternion(np.deg2rad(stroke), np.deg2rad(dev), np.deg2rad(psi), "right_wing")
+    return make_state([1.0, 2.0, 3.0], qb, ql, qr)
+
+
+@given(st.floats(-60, 60), st.floats(-60, 60), st.floats(-30, 30), st.floats(10, 170))
+def test_roll_constraint_leaves_a_symmetric_pose_unchanged(roll, stroke, dev, psi):
+    p = _symmetric_pose(roll, stroke, dev, psi)
+    assert abs(roll_asymmetry(p)) < 1e-9
+    q = roll_symmetry(p, MODEL)
+    for s in (slice(3, 7), slice(7, 11), slice(11, 15)):
+        assert abs(abs(q[s] @ p[s]) - 1.0) < 1e-9
+    assert np.allclose(q[:3], p[:3])
+
+
+@given(st.floats(-40, 40), st.floats(-50, 50), st.floats(-20, 20))
+def test_roll_constraint_restores_the_symmetry_of_a_rolled_pose(extra_roll, stroke, dev):
+    p = _symmetric_pose(0.0, stroke, dev, 60.0)
+    # roll the body but keep the wings where they are in the world: an asymmetric estimate
+    rolled = p.copy()
+    Rb = Rotation.from_quat(p[3:7])
+    dR = Rotation.from_rotvec([np.deg2rad(extra_roll), 0, 0])
+    rolled[3:7] = (Rb * dR).as_quat()
+    for s in (slice(7, 11), slice(11, 15)):
+        rolled[s] = (dR.inv() * Rotation.from_quat(p[s])).as_quat()
+    assert abs(np.rad2deg(roll_asymmetry(rolled)) + extra_roll) < 1e-6 or abs(extra_roll) < 1e-9
+    q = roll_symmetry(rolled, MODEL)
+    # A6 re-solves the wings about hinges that moved with the roll, so the symmetry after
+    # one projection is close, not exact
+    assert abs(np.rad2deg(roll_asymmetry(q))) < 0.1 * abs(extra_roll) + 1e-6
+    # back to (nearly) the symmetric body roll, wing tips near where they were in the world
+    err = (Rotation.from_quat(q[3:7]) * Rb.inv()).magnitude()
+    assert np.rad2deg(err) < 0.25 * abs(extra_roll) + 1e-6
+    tips = MODEL.landmarks(q)["left_tip"], MODEL.landmarks(rolled)["left_tip"]
+    assert np.linalg.norm(tips[0] - tips[1]) < 0.2 * MODEL.shape.wing_length
+
+
+def _trajectory_at(freq, seed):
+    traj = make_trajectory("voluntary", 0.06, np.random.default_rng(seed))
+    traj.params.update(freq_start=freq, freq_end=freq, freq_drift=0.0, t_flap=0.0,
+                       t_jump=0.0)
+    return traj
+
+
+def test_motion_prior_is_velocity_invariant():
+    fps = 6000.0
+    t = np.arange(360) / fps
+    db = MotionDatabase([_trajectory_at(220.0, 41).poses(t)])
+    test = _trajectory_at(275.0, 41).poses(t)  # the same kinematics, 25 % faster
+    e_prior, e_cv, used = [], [], 0
+    for k in range(40, 350):
+        pred, u = db.predict(test[k - 5:k])
+        used += u
+        cv = constant_velocity(test[k - 2], test[k - 1])
+        for s in (slice(7, 11), slice(11, 15)):
+            e_prior.append((Rotation.from_quat(pred[s]).inv() * Rotation.from_quat(test[k, s]))
+                           .magnitude())
+            e_cv.append((Rotation.from_quat(cv[s]).inv() * Rotation.from_quat(test[k, s]))
+                        .magnitude())
+    assert used > 250
+    assert np.mean(e_prior) < 0.5 * np.mean(e_cv)
+    # the scale found is the frequency ratio
+    assert db.match(test[200:205])[1] == pytest.approx(220.0 / 275.0, rel=0.06)
+
+
+def test_default_database_loads_and_predicts():
+    db = default_database()
+    assert len(db) == 3
+    traj = make_trajectory("voluntary", 0.02, np.random.default_rng(3))
+    poses = traj.poses(np.arange(120) / 6000.0)
+    pred, used = db.predict(poses[90:95])
+    assert used and pred.shape == (15,)
+
+
+def test_tracks_a_short_flight(flight_recording):
+    rec = load_recording(flight_recording)
+    truth = read_pose_csv(flight_recording / "truth.csv")
+    result = track_recording(rec, prior=default_database())
+    assert result.n == 48 and result.message == ""
+    assert sum(s == "ok" for s in result.status) >= 45
+    assert np.nanmedian(result.residual_px) < 1.0
+    for sl, side in ((slice(7, 11), "left_wing"), (slice(11, 15), "right_wing")):
+        est = np.rad2deg(wing_angles(result.state[:, sl], side))
+        tru = np.rad2deg(wing_angles(truth[:, sl], side))
+        assert np.sqrt(np.mean((est[:, 0] - tru[:, 0]) ** 2)) < 3.0  # stroke position
+    assert np.linalg.norm(result.state[:, :3] - truth[:, :3], axis=1).max() < 0.1
+
+
+def test_init_point_errors(flight_recording, tmp_path):
+    rec = load_recording(flight_recording)
+    pts = {k: v.copy() for k, v in rec.init_points.items()}
+    pts["left_tip"][1:] = np.nan
+    with pytest.raises(RecordingError, match="point 'left_tip' is in 1 view; expected two"):
+        triangulate_init_points(rec.cameras, pts)
+    pts = {k: v.copy() for k, v in rec.init_points.items()}
+    pts["head"][0] += [40.0, -25.0]
+    with pytest.raises(RecordingError, match="point 'head' does not triangulate"):
+        triangulate_init_points(rec.cameras, pts)
+
+
+def test_a_fly_that_leaves_the_view_is_predicted_not_fitted(flight_recording, tmp_path):
+    rec_dir = tmp_path / "rec"
+    shutil.copytree(flight_recording, rec_dir)
+    for cam in ("cam1", "cam2", "cam3"):  # the fly gone from frame 30 on
+        for k in range(30, 48):
+            shutil.copy(rec_dir / f"{cam}_background.png", rec_dir / cam / f"{k:06d}.png")
+    rec = load_recording(rec_dir)
+    result = track_recording(rec, frames=range(0, 44), config=TrackConfig(max_predicted=5))
+    assert result.status[29] in ("ok", "poor_fit")  # fitted
+    assert set(result.status[30:35]) == {"predicted"}
+    assert set(result.status[35:]) == {"lost"}
+    assert np.all(np.isfinite(result.state))
+
+
+def test_a_corrupt_frame_ends_tracking_and_keeps_what_was_done(flight_recording, tmp_path):
+    rec_dir = tmp_path / "rec"
+    shutil.copytree(flight_recording, rec_dir)
+    (rec_dir / "cam2" / "000010.png").write_bytes(b"broken")
+    rec = load_recording(rec_dir)
+    result = track_recording(rec, frames=range(0, 20))
+    assert result.n == 10 and "000010.png" in result.message
