@@ -83,3 +83,37 @@ def test_segment_writes_masks_table_and_figures(small_recording, tmp_path, capsy
     code, _, err = run(["segment", str(small_recording), "-o", str(out), "--frames", "5:99"],
                        capsys)
     assert code == 2 and "--frames: expected 0 <= A < B <= 24" in err
+
+
+def test_track_writes_pose_h5_and_kinematics(small_recording, tmp_path, capsys):
+    out = tmp_path / "trk"
+    code, stdout, err = run(["track", str(small_recording), "-o", str(out), "--frames", "0:6"],
+                            capsys)
+    assert code == 0, err
+    assert "tracked 6 frames" in stdout
+    import csv
+
+    import h5py
+
+    with (out / "pose.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 6 and list(rows[0])[-2:] == ["residual_px", "status"]
+    assert rows[0]["status"] in ("ok", "poor_fit", "predicted", "lost")
+    with h5py.File(out / "track.h5") as f:
+        assert f["state"].shape == (6, 15) and f["covariance"].shape == (6, 15, 15)
+        assert f["correspondences"].shape == (6, 3)
+    with (out / "kinematics.csv").open() as fh:
+        assert next(csv.reader(fh))[5:8] == ["body_roll_deg", "body_pitch_deg", "body_yaw_deg"]
+    code, _, err = run(["track", str(small_recording), "-o", str(out)], capsys)
+    assert code == 2 and "already holds pose.csv" in err
+
+
+def test_track_with_unusable_init_points_is_one_line_exit_2(small_recording, tmp_path, capsys):
+    path = small_recording / "init_points.csv"
+    lines = [ln for ln in path.read_text().splitlines() if not ln.startswith("tail,cam1")
+             and not ln.startswith("tail,cam2")]
+    path.write_text("\n".join(lines) + "\n")
+    code, _, err = run(["track", str(small_recording), "-o", str(tmp_path / "t")], capsys)
+    assert code == 2 and err.count("\n") == 1
+    assert "point 'tail' is in 1 view; expected two or more" in err
+    assert not (tmp_path / "t" / "pose.csv").exists()

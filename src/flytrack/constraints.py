@@ -108,7 +108,7 @@ def _roll_step(P: np.ndarray, model: FlyModel, min_projection: float) -> np.ndar
     return align_state(normalize_state(out), P)
 
 
-def project(p, model: FlyModel, *, roll: bool = True) -> np.ndarray:
+def project(p, model: FlyModel, *, roll: bool = True, passes: int = 2) -> np.ndarray:
     """The complete projection ``w = w2(w1(p))`` (``roll=False``: w1 only)."""
     q = normalize_state(p)
-    return roll_symmetry(q, model) if roll else q
+    return roll_symmetry(q, model, passes=passes) if roll else q

@@ -42,6 +42,7 @@ class TrackConfig:
     segment: SegmentConfig = field(default_factory=SegmentConfig)
     wing_hypotheses: int = 8
     init_iterations: int = 15
+    hypothesis_deg: float = 4.0
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
@@ -131,6 +132,23 @@ def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackCon
     return x, shape
 
 
+def _wing_disagreement(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest angle (deg) between the two states' wing rotations."""
+    from scipy.spatial.transform import Rotation
+
+    out = 0.0
+    for sl in (slice(7, 11), slice(11, 15)):
+        d = (Rotation.from_quat(a[sl]).inv() * Rotation.from_quat(b[sl])).magnitude()
+        out = max(out, float(np.rad2deg(d)))
+    return out
+
+
+def _fit_cost(upd) -> float:
+    """How badly an update's final state fits: mean residual (px), inf without edges."""
+    n = len(upd.corr)
+    return upd.residual_px if n and np.isfinite(upd.residual_px) else np.inf
+
+
 def _silhouette_iou(model: FlyModel, x: np.ndarray, cameras, targets) -> np.ndarray:
     out = np.full(len(cameras), np.nan)
     for c, (cam, t) in enumerate(zip(cameras, targets, strict=True)):
@@ -211,6 +229,13 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             fcfg = cfg.filter if not first else replace(
                 cfg.filter, iterations=cfg.init_iterations, full_every=1)
             upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
+            if prior_used and len(states) >= 2:
+                # the database and constant velocity disagree: fit from both, keep the better
+                cv = constant_velocity(states[-2], states[-1])
+                if _wing_disagreement(cv, x_pred) > cfg.hypothesis_deg:
+                    alt = update(model, cv, P_pred, correspond, fcfg, refine)
+                    if _fit_cost(alt) < _fit_cost(upd):
+                        upd = alt
             t3 = time.perf_counter()
             timing["register+update"] += t3 - t2
             nc = upd.corr.per_camera(n_cam)
