@@ -207,3 +207,18 @@ def test_a_corrupt_frame_ends_tracking_and_keeps_what_was_done(flight_recording,
     rec = load_recording(rec_dir)
     result = track_recording(rec, frames=range(0, 20))
     assert result.n == 10 and "000010.png" in result.message
+
+
+def test_pose_files_with_missing_columns_or_text_are_refused(tmp_path):
+    p = tmp_path / "pose.csv"
+    p.write_text("frame,x,y,z\n0,1,2,3\n")
+    with pytest.raises(RecordingError, match="missing column 'qb_x'; a pose file needs"):
+        read_pose_csv(p)
+    cols = "x,y,z,qb_x,qb_y,qb_z,qb_w,qlw_x,qlw_y,qlw_z,qlw_w,qrw_x,qrw_y,qrw_z,qrw_w"
+    p.write_text(cols + "\n" + ",".join(["1"] * 14 + ["abc"]) + "\n")
+    with pytest.raises(RecordingError, match="line 2: expected numbers in the pose file"):
+        read_pose_csv(p)
+    p.write_text(cols + "\n" + ",".join(["0"] * 6 + ["1"] + ["0"] * 3 + ["1"] + ["0"] * 3
+                                        + ["1"]) + "\n" + ",".join([""] * 15) + "\n")
+    states = read_pose_csv(p)
+    assert states.shape == (2, 15) and np.all(np.isnan(states[1]))

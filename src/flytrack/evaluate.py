@@ -10,13 +10,11 @@ defined for a still wing) and from the first downstroke on, as the paper did.
 
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 
 import numpy as np
 
-from .errors import RecordingError
 from .kinematics import KINEMATICS_COLUMNS, pose_kinematics
 from .model import FlyShape
 from .prior import read_pose_csv
@@ -29,23 +27,9 @@ QUANTITIES = ("position_pct_bl", "roll", "pitch", "yaw", "stroke", "deviation", 
 
 def read_kinematics(path: str | Path) -> dict[str, np.ndarray]:
     """A kinematics.csv (DESIGN.md columns) as arrays; empty cells are NaN."""
-    path = Path(path)
-    try:
-        with path.open(newline="") as fh:
-            rows = list(csv.reader(fh))
-    except OSError as exc:
-        raise RecordingError(f"{path}: cannot read kinematics ({exc.strerror})") from None
-    if not rows:
-        raise RecordingError(f"{path}: empty; expected a kinematics.csv header and rows")
-    header = [c.strip() for c in rows[0]]
-    missing = [c for c in KINEMATICS_COLUMNS if c not in header]
-    if missing:
-        raise RecordingError(f"{path}: missing column {missing[0]!r}")
-    out = {}
-    for c in KINEMATICS_COLUMNS:
-        i = header.index(c)
-        out[c] = np.array([float(r[i]) if r[i].strip() else np.nan for r in rows[1:]])
-    return out
+    from .io import read_csv_columns
+
+    return read_csv_columns(path, KINEMATICS_COLUMNS, what="kinematics file")
 
 
 def _wrap(d):

@@ -493,3 +493,33 @@ def parse_frame_range(spec: str | None, n_frames: int, *, first: int = 0) -> ran
             f"--frames: expected 0 <= A < B <= {n_frames} for this recording, got {spec!r}"
         )
     return range(a, b)
+
+
+def read_csv_columns(path: str | Path, columns: Sequence[str], *, what: str
+                     ) -> dict[str, np.ndarray]:
+    """Numeric columns of a CSV with a header, as float arrays (empty cells are NaN).
+
+    ``what`` names the kind of file in errors ("pose file", "kinematics").
+    """
+    path = Path(path)
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.reader(fh))
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read {what} ({exc.strerror})") from None
+    if not rows:
+        raise RecordingError(f"{path}: empty {what}; expected a header and rows")
+    header = [c.strip() for c in rows[0]]
+    missing = [c for c in columns if c not in header]
+    if missing:
+        raise RecordingError(f"{path}: missing column {missing[0]!r}; a {what} needs the "
+                             f"columns {', '.join(columns)}")
+    idx = [header.index(c) for c in columns]
+    out = np.full((len(rows) - 1, len(columns)), np.nan)
+    for i, r in enumerate(rows[1:]):
+        try:
+            out[i] = [float(r[j]) if r[j].strip() else np.nan for j in idx]
+        except (ValueError, IndexError):
+            raise RecordingError(f"{path}: line {i + 2}: expected numbers in the {what} "
+                                 "columns") from None
+    return {c: out[:, k] for k, c in enumerate(columns)}

@@ -19,7 +19,6 @@ is predicted at constant velocity.
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
@@ -27,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from .errors import InputError, RecordingError
+from .errors import InputError
 from .model import align_state, normalize_state
 
 __all__ = ["MotionDatabase", "constant_velocity", "default_database", "read_pose_csv"]
@@ -237,28 +236,10 @@ class MotionDatabase:
 
 def read_pose_csv(path: str | Path) -> np.ndarray:
     """The states (N, 15) of a pose.csv or truth.csv (DESIGN.md columns); NaN rows kept."""
-    path = Path(path)
-    try:
-        with path.open(newline="") as fh:
-            rows = list(csv.reader(fh))
-    except OSError as exc:
-        raise RecordingError(f"{path}: cannot read pose file ({exc.strerror})") from None
-    if not rows:
-        raise RecordingError(f"{path}: empty pose file; expected a header and rows")
-    header = [c.strip() for c in rows[0]]
-    missing = [c for c in POSE_STATE_COLUMNS if c not in header]
-    if missing:
-        raise RecordingError(f"{path}: missing pose column {missing[0]!r}; expected the "
-                             f"pose.csv columns {', '.join(POSE_STATE_COLUMNS)}")
-    idx = [header.index(c) for c in POSE_STATE_COLUMNS]
-    out = np.full((len(rows) - 1, 15), np.nan)
-    for i, r in enumerate(rows[1:]):
-        try:
-            out[i] = [float(r[j]) if r[j].strip() else np.nan for j in idx]
-        except (ValueError, IndexError):
-            raise RecordingError(f"{path}: line {i + 2}: expected numbers in the pose "
-                                 "columns") from None
-    return out
+    from .io import read_csv_columns
+
+    cols = read_csv_columns(path, POSE_STATE_COLUMNS, what="pose file")
+    return np.column_stack([cols[c] for c in POSE_STATE_COLUMNS])
 
 
 def default_database(**kw) -> MotionDatabase:
