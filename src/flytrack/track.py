@@ -43,6 +43,7 @@ class TrackConfig:
     wing_hypotheses: int = 8
     init_iterations: int = 15
     hypothesis_deg: float = 4.0
+    retry_residual_px: float = 0.9
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
@@ -229,8 +230,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             fcfg = cfg.filter if not first else replace(
                 cfg.filter, iterations=cfg.init_iterations, full_every=1)
             upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
-            if prior_used and len(states) >= 2:
-                # the database and constant velocity disagree: fit from both, keep the better
+            if prior_used and len(states) >= 2 and _fit_cost(upd) > cfg.retry_residual_px:
+                # a poor fit from the database's prediction: if constant velocity predicts
+                # otherwise, fit from there too and keep the better of the two
                 cv = constant_velocity(states[-2], states[-1])
                 if _wing_disagreement(cv, x_pred) > cfg.hypothesis_deg:
                     alt = update(model, cv, P_pred, correspond, fcfg, refine)
