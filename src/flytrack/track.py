@@ -43,7 +43,7 @@ class TrackConfig:
     wing_hypotheses: int = 8
     init_iterations: int = 15
     hypothesis_deg: float = 4.0
-    retry_residual_px: float = 0.9
+    retry_residual_px: float = 0.0
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
