@@ -228,11 +228,13 @@ def histogram_valley(counts: np.ndarray, mix: Mixture, *, lo: float, hi: float,
     """The first valley of the (lightly smoothed) histogram above the body's peak.
 
     Two Gaussians of very different widths put their density minimum next to the narrower
-    one; the histogram's own valley is where the two classes of pixels part. Going up from
-    the dark (body) peak, the first local maximum whose valley is deeper than ``depth``
-    times its height ends the body; the valley's lowest bin is the threshold. Overlapping
-    wings (a darker appendage mode) thus stay appendages. Falls back to ``default`` (the
-    mixture's minimum) when no such valley lies below the appendage mean.
+    one; the histogram's own valley is where the two classes of pixels part. The body's
+    peak is the tallest clear peak (at least a fifth of the tallest of all) no lighter than
+    the dark component's mean plus one standard deviation; going up from it, the
+    first local maximum whose valley is deeper than ``depth`` times its height ends the
+    body, and the valley's lowest bin is the threshold. Overlapping wings (a darker
+    appendage mode) thus stay appendages. Falls back to ``default`` (the mixture's minimum)
+    when there is no such valley.
     """
     n = np.asarray(counts, dtype=np.float64)
     bins = len(n)
@@ -240,11 +242,16 @@ def histogram_valley(counts: np.ndarray, mix: Mixture, *, lo: float, hi: float,
     kern = np.exp(-0.5 * (k / smooth_bins) ** 2)
     sm = np.convolve(n, kern / kern.sum(), mode="same")
     x = lo + (np.arange(bins) + 0.5) * (hi - lo) / bins
-    below = np.flatnonzero(x <= default)
-    top = np.flatnonzero(x <= mix.mean[1])
-    if below.size < 2 or top.size < 3:
+    top = np.flatnonzero(x <= max(mix.mean[1], default))
+    if top.size < 3:
         return default
-    p0 = below[np.argmax(sm[below])]  # the body's peak
+    # the body's peak: the tallest clear peak within the dark component's mean + 1 sd
+    inner = sm[1:-1]
+    peaks = np.flatnonzero((inner > sm[:-2]) & (inner >= sm[2:]) & (inner >= 0.2 * sm.max())) + 1
+    peaks = peaks[x[peaks] <= min(mix.mean[0] + mix.std[0], default)]
+    if peaks.size == 0:
+        return default
+    p0 = int(peaks[np.argmax(sm[peaks])])
     lowest = p0
     for i in range(p0 + 1, top[-1] + 1):
         if sm[i] < sm[lowest]:
