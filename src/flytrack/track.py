@@ -42,8 +42,9 @@ class TrackConfig:
     segment: SegmentConfig = field(default_factory=SegmentConfig)
     wing_hypotheses: int = 8
     init_iterations: int = 15
-    hypothesis_deg: float = 4.0
+    hypothesis_deg: float = 10.0
     retry_residual_px: float = 0.0
+    hypothesis_iterations: int = 3
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
@@ -235,7 +236,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 # otherwise, fit from there too and keep the better of the two
                 cv = constant_velocity(states[-2], states[-1])
                 if _wing_disagreement(cv, x_pred) > cfg.hypothesis_deg:
-                    alt = update(model, cv, P_pred, correspond, fcfg, refine)
+                    alt = update(model, cv, P_pred, correspond,
+                                 replace(fcfg, iterations=cfg.hypothesis_iterations), refine)
                     if _fit_cost(alt) < _fit_cost(upd):
                         upd = alt
             t3 = time.perf_counter()
