@@ -42,9 +42,9 @@ class TrackConfig:
     segment: SegmentConfig = field(default_factory=SegmentConfig)
     wing_hypotheses: int = 8
     init_iterations: int = 15
-    hypothesis_deg: float = 10.0
+    hypothesis_deg: float = 4.0
     retry_residual_px: float = 0.0
-    hypothesis_iterations: int = 3
+    hypothesis_iterations: int = 5
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
