@@ -31,7 +31,7 @@ import numpy as np
 import scipy.linalg
 
 from .constraints import project
-from .model import FlyModel
+from .model import FlyModel, align_state
 from .register import Correspondences, residuals, world_points
 
 __all__ = ["FilterConfig", "UpdateResult", "process_noise", "update"]
@@ -106,19 +106,21 @@ def _sigma_residuals(model: FlyModel, x: np.ndarray, S: np.ndarray, corr: Corres
 
 def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
            correspond: Callable[[np.ndarray], Correspondences], cfg: FilterConfig | None = None,
-           refine: Callable[[np.ndarray, Correspondences], Correspondences] | None = None
-           ) -> UpdateResult:
+           refine: Callable[[np.ndarray, Correspondences], Correspondences] | None = None,
+           x_start: np.ndarray | None = None) -> UpdateResult:
     """Iterated SPKF measurement update of a predicted state.
 
     ``correspond(x)`` registers the model at state x and returns its correspondences;
     ``refine(x, corr)``, when given, searches the edges of the same model points again
     from x (cheap) and is used between full registrations (every ``full_every``-th
-    iteration is a full one).
+    iteration is a full one). ``x_start`` is the first iterate (default: the prediction),
+    for continuing an update.
     """
     cfg = cfg or FilterConfig()
     x_pred = project(x_pred, model, roll=cfg.roll_constraint)
     S = np.linalg.cholesky(P_pred + 1e-15 * np.eye(len(x_pred)))
-    x = x_pred.copy()
+    x = x_pred.copy() if x_start is None else align_state(
+        project(x_start, model, roll=cfg.roll_constraint), x_pred)
     A = np.eye(len(x))
     corr = Correspondences.empty()
     hist = []

@@ -43,8 +43,7 @@ class TrackConfig:
     wing_hypotheses: int = 8
     init_iterations: int = 15
     hypothesis_deg: float = 4.0
-    retry_residual_px: float = 0.0
-    hypothesis_iterations: int = 5
+    hypothesis_iterations: int = 2
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
@@ -230,16 +229,19 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             first = not states
             fcfg = cfg.filter if not first else replace(
                 cfg.filter, iterations=cfg.init_iterations, full_every=1)
-            upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
-            if prior_used and len(states) >= 2 and _fit_cost(upd) > cfg.retry_residual_px:
-                # a poor fit from the database's prediction: if constant velocity predicts
-                # otherwise, fit from there too and keep the better of the two
-                cv = constant_velocity(states[-2], states[-1])
-                if _wing_disagreement(cv, x_pred) > cfg.hypothesis_deg:
-                    alt = update(model, cv, P_pred, correspond,
-                                 replace(fcfg, iterations=cfg.hypothesis_iterations), refine)
-                    if _fit_cost(alt) < _fit_cost(upd):
-                        upd = alt
+            cv = constant_velocity(states[-2], states[-1]) if len(states) >= 2 else None
+            if (prior_used and cv is not None
+                    and _wing_disagreement(cv, x_pred) > cfg.hypothesis_deg):
+                # the database and constant velocity disagree: a short fit from each, then
+                # the better one goes on (a slow drift does not show in one fit's residual)
+                short = replace(fcfg, iterations=cfg.hypothesis_iterations)
+                a = update(model, x_pred, P_pred, correspond, short, refine)
+                b = update(model, cv, P_pred, correspond, short, refine)
+                start, mean = (a, x_pred) if _fit_cost(a) <= _fit_cost(b) else (b, cv)
+                rest = replace(fcfg, iterations=max(fcfg.iterations - short.iterations, 1))
+                upd = update(model, mean, P_pred, correspond, rest, refine, x_start=start.x)
+            else:
+                upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
             t3 = time.perf_counter()
             timing["register+update"] += t3 - t2
             nc = upd.corr.per_camera(n_cam)
