@@ -33,6 +33,7 @@ from .errors import OutputExistsError, RecordingError
 from .model import LANDMARKS
 
 __all__ = [
+    "POSE_COLUMNS",
     "FrameSource",
     "ImageSequence",
     "MultiPageTiff",
@@ -43,7 +44,14 @@ __all__ = [
     "prepare_output_dir",
     "read_image",
     "read_init_points",
+    "write_table",
 ]
+
+#: the state columns of pose.csv and truth.csv (DESIGN.md)
+POSE_COLUMNS = (
+    "frame", "time_s", "x", "y", "z", "qb_x", "qb_y", "qb_z", "qb_w",
+    "qlw_x", "qlw_y", "qlw_z", "qlw_w", "qrw_x", "qrw_y", "qrw_z", "qrw_w",
+)
 
 IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg", ".pgm"}
 TIFF_SUFFIXES = {".tif", ".tiff"}
@@ -523,3 +531,27 @@ def read_csv_columns(path: str | Path, columns: Sequence[str], *, what: str
             raise RecordingError(f"{path}: line {i + 2}: expected numbers in the {what} "
                                  "columns") from None
     return {c: out[:, k] for k, c in enumerate(columns)}
+
+
+def write_table(path: Path, columns, data: dict | np.ndarray) -> None:
+    """Write a CSV with a header; integer columns as integers, floats with 10 digits."""
+    if isinstance(data, dict):
+        cols = [np.asarray(data[c]) for c in columns]
+    else:
+        arr = np.asarray(data)
+        cols = [arr[:, i] for i in range(arr.shape[1])]
+    lines = [",".join(columns)]
+    for row in zip(*cols, strict=True):
+        cells = []
+        for v in row:
+            if isinstance(v, bool | np.bool_):
+                cells.append(str(int(v)))
+            elif isinstance(v, np.integer | int):
+                cells.append(str(int(v)))
+            elif isinstance(v, str):
+                cells.append(v)
+            else:
+                cells.append("nan" if not np.isfinite(v) else f"{float(v):.10g}")
+        lines.append(",".join(cells))
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")

@@ -34,7 +34,7 @@ import numpy as np
 from . import __version__
 from .camera import Camera, dlt_from_projection, write_dlt_csv
 from .errors import InputError
-from .io import atomic_path, prepare_output_dir
+from .io import POSE_COLUMNS, atomic_path, prepare_output_dir, write_table
 from .kinematics import KINEMATICS_COLUMNS, body_quaternion, pose_kinematics, wing_quaternion
 from .model import LANDMARKS, FlyModel, FlyShape, make_state
 from .render import bounding_box, render_rings
@@ -51,10 +51,6 @@ __all__ = [
 ]
 
 SCENARIOS = ("voluntary", "escape")
-POSE_COLUMNS = (
-    "frame", "time_s", "x", "y", "z", "qb_x", "qb_y", "qb_z", "qb_w",
-    "qlw_x", "qlw_y", "qlw_z", "qlw_w", "qrw_x", "qrw_y", "qrw_z", "qrw_w",
-)
 LABEL_BITS = {"body": 1, "left_wing": 2, "right_wing": 4, "legs": 8}
 _SS = 4  # supersampling of the fly's silhouettes: geometrically exact edges
 D2R = math.pi / 180.0
@@ -424,30 +420,6 @@ class _Renderer:
 
 
 # -- writing -----------------------------------------------------------------------------------
-def write_table(path: Path, columns, data: dict | np.ndarray) -> None:
-    """Write a CSV with a header; integer columns as integers, floats with 10 digits."""
-    if isinstance(data, dict):
-        cols = [np.asarray(data[c]) for c in columns]
-    else:
-        arr = np.asarray(data)
-        cols = [arr[:, i] for i in range(arr.shape[1])]
-    lines = [",".join(columns)]
-    for row in zip(*cols, strict=True):
-        cells = []
-        for v in row:
-            if isinstance(v, bool | np.bool_):
-                cells.append(str(int(v)))
-            elif isinstance(v, np.integer | int):
-                cells.append(str(int(v)))
-            elif isinstance(v, str):
-                cells.append(v)
-            else:
-                cells.append("nan" if not np.isfinite(v) else f"{float(v):.10g}")
-        lines.append(",".join(cells))
-    with atomic_path(path) as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
-
-
 def _write_recording_toml(path: Path, cfg: SynthConfig, names: list[str]) -> None:
     lines = [
         "# synthetic recording made by flytrack synth (see synth.json for the generator's",
