@@ -117,3 +117,25 @@ def test_track_with_unusable_init_points_is_one_line_exit_2(small_recording, tmp
     assert code == 2 and err.count("\n") == 1
     assert "point 'tail' is in 1 view; expected two or more" in err
     assert not (tmp_path / "t" / "pose.csv").exists()
+
+
+def test_sheet_and_option_errors(small_recording, tmp_path, capsys):
+    png = tmp_path / "sheet.png"
+    code, out, err = run(["sheet", str(small_recording), "-o", str(png), "--frames", "0,5"],
+                         capsys)
+    assert code == 0 and png.stat().st_size > 1000
+    code, _, err = run(["sheet", str(small_recording), "-o", str(png)], capsys)
+    assert code == 2 and "already exists" in err
+    code, _, err = run(["sheet", str(small_recording), "-o", str(tmp_path / "b.png"),
+                        "--frames", "0,x"], capsys)
+    assert code == 2 and "--frames: expected comma-separated whole numbers" in err
+    code, _, err = run(["sheet", str(small_recording), "-o", str(tmp_path / "c.png"),
+                        "--frames", "99"], capsys)
+    assert code == 2 and "--frames: expected indices from 0 to 23" in err
+    code, _, err = run(["segment", str(small_recording), "-o", str(tmp_path / "s"),
+                        "--frames", "0:4", "--overlay-frame", "7"], capsys)
+    assert code == 2 and "--overlay-frame: expected a frame in 0:4, got 7" in err
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    code, _, err = run(["track", str(small_recording), "-o", str(afile)], capsys)
+    assert code == 2 and "expected a folder for the outputs, got a file" in err

@@ -222,3 +222,43 @@ def test_pose_files_with_missing_columns_or_text_are_refused(tmp_path):
                                         + ["1"]) + "\n" + ",".join([""] * 15) + "\n")
     states = read_pose_csv(p)
     assert states.shape == (2, 15) and np.all(np.isnan(states[1]))
+
+
+def test_pose_from_degenerate_points_is_refused():
+    from flytrack.init import pose_from_landmarks
+
+    X = {"head": np.array([1.0, 0, 0]), "tail": np.array([-1.0, 0, 0]),
+         "left_hinge": np.array([0.3, -0.3, 0]), "right_hinge": np.array([0.3, 0.3, 0]),
+         "left_tip": np.array([0.3, -2.5, 0]), "right_tip": np.array([0.3, 2.5, 0])}
+    x, shape = pose_from_landmarks(X)
+    assert shape.length == pytest.approx(2.0)
+    with pytest.raises(RecordingError, match="head and tail coincide"):
+        pose_from_landmarks({**X, "tail": X["head"]})
+    with pytest.raises(RecordingError, match="hinges lie on the body axis"):
+        pose_from_landmarks({**X, "left_hinge": np.array([0.2, 0, 0]),
+                             "right_hinge": np.array([0.5, 0, 0])})
+    with pytest.raises(RecordingError, match="right_hinge and right_tip coincide"):
+        pose_from_landmarks({**X, "right_tip": X["right_hinge"]})
+
+
+def test_a_recording_without_init_points_says_so(flight_recording, tmp_path):
+    rec_dir = tmp_path / "rec"
+    shutil.copytree(flight_recording, rec_dir)
+    toml = rec_dir / "recording.toml"
+    toml.write_text(toml.read_text().replace('init_points = "init_points.csv"\n', ""))
+    rec = load_recording(rec_dir)
+    with pytest.raises(RecordingError, match="has no init_points; expected init_points.csv"):
+        track_recording(rec, frames=range(0, 2))
+
+
+def test_motion_database_input_checks():
+    from flytrack.errors import InputError
+
+    with pytest.raises(InputError, match="history length m >= 2"):
+        MotionDatabase([], m=1)
+    with pytest.raises(InputError, match=r"pose sequences of shape \(N, 15\)"):
+        MotionDatabase([np.zeros((10, 14))])
+    db = MotionDatabase([])
+    with pytest.raises(InputError, match="at least 2 states"):
+        db.predict(np.zeros((1, 15)))
+    assert db.match(np.zeros((5, 15))) is None
