@@ -123,8 +123,7 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite):
 
     from tqdm import tqdm
 
-    from .io import load_recording, parse_frame_range
-    from .segment_report import check_outputs
+    from .io import check_outputs, load_recording, parse_frame_range
     from .track import track_recording
     from .track_output import OUTPUTS, write_track
 

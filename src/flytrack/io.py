@@ -39,6 +39,7 @@ __all__ = [
     "MultiPageTiff",
     "Recording",
     "atomic_path",
+    "check_outputs",
     "load_recording",
     "open_frames",
     "prepare_output_dir",
@@ -86,6 +87,19 @@ def atomic_path(path: str | Path, *, directory: bool = False) -> Iterator[Path]:
         else:
             tmp.unlink(missing_ok=True)
         raise
+
+
+def check_outputs(out: str | Path, names, *, overwrite: bool) -> None:
+    """Refuse to replace existing result files in folder ``out`` unless asked: one error
+    naming them all."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutputExistsError(f"{out}: expected a folder for the outputs, got a file")
+    existing = [n for n in names if (out / n).exists()]
+    if existing and not overwrite:
+        raise OutputExistsError(
+            f"{out}: already holds {', '.join(existing)}; pass --overwrite to replace"
+        )
 
 
 def _umask() -> int:

@@ -58,15 +58,6 @@ def constant_velocity(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
     return align_state(normalize_state(out), cur)
 
 
-def _aligned(q: np.ndarray) -> np.ndarray:
-    """Quaternion sequences (..., N, 4) with signs made continuous along N."""
-    q = np.array(q, dtype=float)
-    dots = np.sum(q[..., 1:, :] * q[..., :-1, :], axis=-1)
-    flips = np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=-1)
-    q[..., 1:, :] *= flips[..., None]
-    return q
-
-
 def _resample(seq: np.ndarray, scale: float) -> np.ndarray:
     """A pose sequence (N, 15) played ``scale`` times slower: round(scale (N - 1)) + 1 samples."""
     n = len(seq)

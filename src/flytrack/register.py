@@ -192,6 +192,20 @@ def _pose_geometry(model: FlyModel, pose: np.ndarray) -> _PoseGeometry:
     return _PoseGeometry(local, world, rings)
 
 
+def _gate(offset: np.ndarray, cfg: RegisterConfig, ok: np.ndarray) -> np.ndarray:
+    """Robust gate: offsets far from the group's median are another object's edges.
+
+    Of the candidates ``ok``, True for offsets within ``outlier_mad`` robust sigmas (at
+    least ``min_gate_px``) of the candidates' median.
+    """
+    if not ok.any():
+        return ok
+    med = np.median(offset[ok])
+    mad = 1.4826 * np.median(np.abs(offset[ok] - med))
+    with np.errstate(invalid="ignore"):
+        return ok & (np.abs(offset - med) <= max(cfg.min_gate_px, cfg.outlier_mad * mad))
+
+
 def _over(mask: np.ndarray, px: np.ndarray) -> np.ndarray:
     """True where pixels (K, 2) (box coordinates) fall on a True pixel of ``mask``."""
     q = np.round(px).astype(int)
@@ -279,12 +293,8 @@ def _register_group(model: FlyModel, geo: _PoseGeometry, camera: Camera, cam_ind
         good &= ~_over(exclude, start - [tx0, ty0])  # wing points over the body's image
     if not good.any():
         return Correspondences.empty()
+    good = _gate(offset, cfg, good)
     on, start, nrm, offset = on[good], start[good], nrm[good], offset[good]
-    # robust gate: offsets far from the group's median are another object's edges
-    med = np.median(offset)
-    mad = 1.4826 * np.median(np.abs(offset - med))
-    keep = np.abs(offset - med) <= max(cfg.min_gate_px, cfg.outlier_mad * mad)
-    on, start, nrm, offset = on[keep], start[keep], nrm[keep], offset[keep]
     edge = start + offset[:, None] * nrm
     n, m = camera.rays(edge)
     depth = camera.depth(world[on])
@@ -391,11 +401,9 @@ def research(model: FlyModel, pose: np.ndarray, cameras: list[Camera], targets,
             good = np.isfinite(offset)
             if g != 0:
                 good &= ~_over(tgt.body_bool, px - [tx0, ty0])
+            good = _gate(offset, cfg, good)
             if not good.any():
                 continue
-            med = np.median(offset[good])
-            mad = 1.4826 * np.median(np.abs(offset[good] - med))
-            good &= np.abs(offset - med) <= max(cfg.min_gate_px, cfg.outlier_mad * mad)
             sel, px, nrm, offset = sel[good], px[good], nrm[good], offset[good]
             edge = px + offset[:, None] * nrm
             n, m = cam.rays(edge)

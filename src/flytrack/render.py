@@ -14,9 +14,8 @@ import cv2
 import numpy as np
 
 from .camera import Camera
-from .model import PARTS, FlyModel
 
-__all__ = ["bounding_box", "render_part", "render_rings", "render_silhouettes"]
+__all__ = ["bounding_box", "render_rings"]
 
 _SHIFT = 4
 _SCALE = float(1 << _SHIFT)
@@ -39,21 +38,13 @@ def bounding_box(pixels: np.ndarray, camera: Camera, pad: int = 3) -> tuple[int,
     return x0, y0, x1, y1
 
 
-def render_part(model: FlyModel, pose: np.ndarray, camera: Camera, part: str,
-                out: np.ndarray, *, box: tuple[int, int, int, int] | None = None,
-                antialias: bool = True) -> None:
-    """Draw one part's silhouette (coverage 255) into ``out`` (uint8, the box's size).
-
-    ``box`` is the image region that ``out`` covers (default: the whole image).
-    """
-    render_rings(model.world_rings(pose, part), camera, out, box=box,
-                 closed_outline=model.parts[part].closed_outline, antialias=antialias)
-
-
 def render_rings(rings_world: np.ndarray, camera: Camera, out: np.ndarray, *,
                  box: tuple[int, int, int, int] | None = None, closed_outline: bool = False,
                  antialias: bool = True, supersample: int = 1) -> None:
-    """Draw a part given by its world rings (n_u, n_v, 3) into ``out`` (see render_part).
+    """Draw a part given by its world rings (n_u, n_v, 3) into ``out`` (uint8, coverage 255).
+
+    ``box`` (x0, y0, x1, y1) is the image region that ``out`` covers (default: the whole
+    image); ``closed_outline`` fills the first ring as one polygon (a wing).
 
     OpenCV fills every pixel a polygon's edge touches, which makes a silhouette about half
     a pixel too wide on each side. ``supersample=F`` draws at F times the resolution and
@@ -82,14 +73,3 @@ def _fill(out: np.ndarray, fixed: np.ndarray, closed_outline: bool, line: int) -
     for i in range(len(fixed) - 1):
         hull = cv2.convexHull(np.concatenate([fixed[i], fixed[i + 1]]))
         cv2.fillConvexPoly(out, hull, 255, line, _SHIFT)
-
-
-def render_silhouettes(model: FlyModel, pose: np.ndarray, camera: Camera,
-                       parts=PARTS, *, antialias: bool = True) -> dict[str, np.ndarray]:
-    """Full-image coverage images (H, W) uint8, one per part, for one pose (15,)."""
-    out = {}
-    for part in parts:
-        img = np.zeros((camera.height, camera.width), np.uint8)
-        render_part(model, pose, camera, part, img, antialias=antialias)
-        out[part] = img
-    return out

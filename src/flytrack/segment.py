@@ -35,13 +35,12 @@ Decisions (where the paper is thin):
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from .errors import InputError, RecordingError
+from .errors import InputError
 
 __all__ = [
     "STATUSES",
@@ -472,27 +471,11 @@ def make_segmenters(recording, config: SegmentConfig | None = None) -> list[Segm
     config = config or SegmentConfig()
     out = []
     for c, src in enumerate(recording.frames):
-        path = recording.background_files[c]
-        if path is not None:
-            from .io import read_image
-
-            bg = read_image(path).astype(np.float32)
-            if bg.shape != src.shape:
-                raise RecordingError(
-                    f"{path}: expected a background of the frames' size {src.shape[1]}x"
-                    f"{src.shape[0]}, got {bg.shape[1]}x{bg.shape[0]}"
-                )
-            if bg.max() > np.iinfo(src.dtype).max:
-                raise RecordingError(f"{path}: background has values past the frames' "
-                                     f"{src.dtype} range")
+        given = recording.background(c)  # in [0, 1], size checked against the frames
+        if given is not None:
+            bg = given * np.float32(src.max_value)  # the segmenter works in frame units
         else:
             bg = estimate_background(src, len(src), samples=config.background_frames,
                                      percentile=config.background_percentile)
         out.append(Segmenter(bg, config, name=recording.cameras[c].name))
     return out
-
-
-def segment_frames(segmenters: Sequence[Segmenter], frames: Sequence[np.ndarray]
-                   ) -> list[Segmentation]:
-    """Segment one synchronized frame per camera."""
-    return [s(f) for s, f in zip(segmenters, frames, strict=True)]

@@ -16,8 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import OutputExistsError
-from .io import Recording, atomic_path, iter_frames
+from .io import Recording, atomic_path, check_outputs, iter_frames
 from .segment import Segmentation, SegmentConfig, make_segmenters
 
 __all__ = ["SEGMENT_COLUMNS", "overlay_image", "run_segment"]
@@ -26,17 +25,6 @@ SEGMENT_COLUMNS = ("frame", "camera", "threshold", "n_foreground", "n_body", "n_
                    "body_mean", "appendage_mean", "noise", "status", "message")
 OUTPUTS = ("masks.h5", "segmentation.csv", "overlay.png", "histogram.png")
 _BINS = 128
-
-
-def check_outputs(out: Path, names, *, overwrite: bool) -> None:
-    """Refuse to replace existing outputs unless asked: one error naming them all."""
-    if out.exists() and not out.is_dir():
-        raise OutputExistsError(f"{out}: expected a folder for the outputs, got a file")
-    existing = [n for n in names if (out / n).exists()]
-    if existing and not overwrite:
-        raise OutputExistsError(
-            f"{out}: already holds {', '.join(existing)}; pass --overwrite to replace"
-        )
 
 
 def overlay_image(frame: np.ndarray, seg: Segmentation, max_value: float) -> np.ndarray:

@@ -229,9 +229,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             first = not states
             fcfg = cfg.filter if not first else replace(
                 cfg.filter, iterations=cfg.init_iterations, full_every=1)
-            cv = constant_velocity(states[-2], states[-1]) if len(states) >= 2 else None
-            if (prior_used and cv is not None
-                    and _wing_disagreement(cv, x_pred) > cfg.hypothesis_deg):
+            cv = constant_velocity(states[-2], states[-1]) if prior_used else None
+            if cv is not None and _wing_disagreement(cv, x_pred) > cfg.hypothesis_deg:
                 # the database and constant velocity disagree: a short fit from each, then
                 # the better one goes on (a slow drift does not show in one fit's residual)
                 short = replace(fcfg, iterations=cfg.hypothesis_iterations)

@@ -12,9 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .io import POSE_COLUMNS, atomic_path, write_table
+from .io import POSE_COLUMNS, atomic_path, check_outputs, write_table
 from .kinematics import KINEMATICS_COLUMNS, pose_kinematics
-from .segment_report import check_outputs
 from .track import TrackResult
 
 __all__ = ["OUTPUTS", "POSE_FILE_COLUMNS", "write_track"]
