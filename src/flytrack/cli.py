@@ -197,6 +197,126 @@ def demo(output, frames, seed, overwrite):
         click.echo(f"  {p}")
 
 
+def _echo_warnings(messages) -> None:
+    for m in messages:
+        click.echo(f"warning: {m}", err=True)
+
+
+def _summary_line(summary: dict) -> str:
+    def fmt(v, spec, unit):
+        return "n/a" if v is None else f"{v:{spec}}{unit}"
+
+    steady = summary["time_to_steady_flight_s"]
+    return (f"{summary['strokes_left']} left and {summary['strokes_right']} right strokes, "
+            f"wingbeat {fmt(summary['wingbeat_frequency_hz'], '.1f', ' Hz')}, amplitude "
+            f"{fmt(summary['stroke_amplitude_deg'], '.1f', ' deg')}, mean body speed "
+            f"{fmt(summary['body_speed_mean_mm_s'], '.0f', ' mm/s')}, steady flight after "
+            f"{fmt(None if steady is None else 1e3 * steady, '.1f', ' ms')}")
+
+
+@cli.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--wing-cutoff", type=click.FloatRange(min=0.0, min_open=True), default=1000.0,
+              show_default=True, help="Low-pass cut-off for the wings, Hz.")
+@click.option("--body-cutoff", type=click.FloatRange(min=0.0, min_open=True), default=250.0,
+              show_default=True, help="Low-pass cut-off for body position and orientation, Hz.")
+@click.option("--no-smooth", is_flag=True, help="Write the raw angles (no filtering).")
+@click.option("--fps", type=click.FloatRange(min=0.0, min_open=True), default=None,
+              help="Frame rate, when OUT has no track.h5 (default: from time_s).")
+@click.option("--overwrite", is_flag=True, help="Replace existing kinematics outputs.")
+def kinematics(out, wing_cutoff, body_cutoff, no_smooth, fps, overwrite):
+    """From OUT/pose.csv to kinematics.csv, strokes.csv and summary.json in OUT."""
+    from .analysis import KINEMATICS_OUTPUTS, run_kinematics
+
+    summary = run_kinematics(out, fps=fps, wing_cutoff_hz=wing_cutoff,
+                             body_cutoff_hz=body_cutoff, smooth=not no_smooth,
+                             overwrite=overwrite)
+    _echo_warnings(summary["warnings"])
+    click.echo(_summary_line(summary))
+    for name in KINEMATICS_OUTPUTS:
+        click.echo(f"  {Path(out) / name}")
+
+
+@cli.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--truth", type=click.Path(path_type=Path), required=True,
+              help="truth.csv, a pose.csv (e.g. a manual digitization), a kinematics.csv or "
+                   "a DLTdv xyzpts.csv of the six landmarks.")
+@click.option("--first-frame", type=int, default=0, show_default=True,
+              help="Frame of the first row of an xyzpts file.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+              help="Folder for errors.csv, errors.png, evaluation.json (default: OUT).")
+@click.option("--overwrite", is_flag=True, help="Replace existing evaluation outputs.")
+def evaluate(out, truth, first_frame, output, overwrite):
+    """Errors of the track in OUT against a reference (the paper's Fig. 9D / 11 table)."""
+    from .evaluate import EVALUATION_OUTPUTS, accuracy_table, write_evaluation
+
+    table = write_evaluation(out, truth, out=output, first_frame=first_frame,
+                             overwrite=overwrite)
+    click.echo(f"{int(table['frames'])} frames in common with {truth}; body length "
+               f"{table['body_length_mm']:.2f} mm")
+    click.echo(accuracy_table(table))
+    for name in EVALUATION_OUTPUTS:
+        click.echo(f"  {Path(output or out) / name}")
+
+
+@cli.command()
+@click.argument("outs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+              help="File name without suffix (default: OUT/flight for one track, "
+                   "./comparison for several).")
+@click.option("--strokes", "stroke_list", default=None,
+              help="Comma-separated stroke numbers to draw wing chords for (default: the "
+                   "first, middle and last).")
+@click.option("--overwrite", is_flag=True, help="Replace existing figures.")
+def plot(outs, output, stroke_list, overwrite):
+    """Figures of tracks: one OUT gives the paper's Fig. 13 layout, several its Fig. 17."""
+    from .analysis import read_strokes, read_track
+    from .errors import InputError, OutputExistsError
+    from .evaluate import read_kinematics
+    from .plot import compare_figure, flight_figure, write_figure
+
+    chosen = None
+    if stroke_list:
+        try:
+            chosen = [int(v) for v in stroke_list.split(",") if v.strip()]
+        except ValueError:
+            raise InputError(f"--strokes: expected comma-separated whole numbers, got "
+                             f"{stroke_list!r}") from None
+    stem = output or (outs[0] / "flight" if len(outs) == 1 else Path("comparison"))
+    for suffix in (".png", ".pdf"):
+        p = Path(f"{stem}{suffix}")
+        if p.exists() and not overwrite:
+            raise OutputExistsError(f"{p}: already exists (pass --overwrite to replace it)")
+    flights = []
+    for out in outs:
+        for name in ("kinematics.csv", "strokes.csv"):
+            if not (out / name).exists():
+                raise InputError(f"{out}: no {name}; expected a track folder (run "
+                                 "'flytrack track' or 'flytrack kinematics' first)")
+        flights.append((str(out), read_kinematics(out / "kinematics.csv"),
+                        read_strokes(out / "strokes.csv")))
+    if len(outs) == 1:
+        poses = read_track(outs[0]) if (outs[0] / "pose.csv").exists() else None
+        kin = flights[0][1]
+        state = None
+        if poses is not None:  # the poses on the kinematics' frames (poses are gap-free)
+            import numpy as np
+
+            k = kin["frame"].astype(int) - int(poses.frames[0])
+            inside = (k >= 0) & (k < len(poses.frames))
+            state = np.full((len(k), 15), np.nan)
+            state[inside] = poses.state[k[inside]]
+        fig = flight_figure(kin, flights[0][2], state, poses.shape if poses else None,
+                            chosen_strokes=chosen, title=str(outs[0]))
+    else:
+        fig, skipped = compare_figure(flights)
+        for name in skipped:
+            click.echo(f"warning: {name}: fewer than three strokes; left out", err=True)
+    for p in write_figure(fig, stem):
+        click.echo(f"wrote {p}")
+
+
 @cli.command()
 @click.argument("recording", type=click.Path(path_type=Path))
 def info(recording):

@@ -22,6 +22,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+from scipy import signal
 from scipy.spatial.transform import Rotation
 
 from .errors import InputError
@@ -33,12 +34,16 @@ __all__ = [
     "angle_of_attack",
     "body_angles",
     "body_quaternion",
+    "landmark_kinematics",
     "level_frame",
     "pose_kinematics",
+    "smooth_poses",
+    "smooth_series",
     "stroke_plane_axes",
     "wing_angles",
     "wing_quaternion",
     "wing_vectors",
+    "wing_span_vectors",
 ]
 
 STROKE_PLANE_DEG = 62.0
@@ -136,10 +141,7 @@ def wing_quaternion(theta, phi, psi, side: str,
     sign = _side_sign(side)
     theta, phi, psi = np.broadcast_arrays(*(np.asarray(a, float) for a in (theta, phi, psi)))
     axes = stroke_plane_axes(beta)
-    x_s, y_s, z_s = axes
-    cp = np.cos(phi)[..., None]
-    u = (cp * np.sin(theta)[..., None] * x_s + cp * np.cos(theta)[..., None] * sign * y_s
-         - np.sin(phi)[..., None] * z_s)
+    u = wing_span_vectors(theta, phi, side, beta)
     e1 = _stroke_basis(theta, sign, axes)
     e3 = sign * np.cross(u, e1)
     c = np.cos(psi)[..., None] * e1 + np.sin(psi)[..., None] * e3
@@ -210,4 +212,173 @@ def pose_kinematics(poses, fps: float, *, first_frame: int = 0, up=(0.0, 0.0, 1.
         out[f"{prefix}_deviation_deg"] = np.rad2deg(ang[:, 1])
         out[f"{prefix}_aoa_deg"] = np.rad2deg(angle_of_attack(np.where(ok[:, None], q, np.nan),
                                                               side))
+    return out
+
+
+def wing_span_vectors(theta, phi, side: str,
+                      beta: float = np.deg2rad(STROKE_PLANE_DEG)) -> np.ndarray:
+    """Body-frame hinge -> tip unit vectors (..., 3) of stroke position and deviation (rad)."""
+    sign = _side_sign(side)
+    x_s, y_s, z_s = stroke_plane_axes(beta)
+    theta, phi = np.broadcast_arrays(np.asarray(theta, float), np.asarray(phi, float))
+    cp = np.cos(phi)[..., None]
+    return (cp * np.sin(theta)[..., None] * x_s + cp * np.cos(theta)[..., None] * sign * y_s
+            - np.sin(phi)[..., None] * z_s)
+
+
+def _finite_runs(ok: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) of the runs of True in a boolean vector."""
+    d = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
+
+
+def smooth_series(x, fps: float, cutoff_hz: float, *, order: int = 4, what: str = "series"
+                  ) -> np.ndarray:
+    """Zero-phase Butterworth low-pass of ``x`` (N, ...) along axis 0, run by run.
+
+    ``order`` is the order of the filter run forward and backward (``sosfiltfilt``: the
+    magnitude response is squared, the phase is zero). Rows with a NaN are gaps: each run of
+    finite rows is filtered on its own and the gaps stay NaN. A run too short for the filter
+    is left as it is (with a warning), and so is everything when the cut-off is not below
+    the Nyquist frequency.
+    """
+    x = np.array(x, dtype=float, copy=True)
+    if not fps > 0:
+        raise InputError(f"Expected a positive frame rate, got {fps!r}")
+    if not cutoff_hz > 0:
+        raise InputError(f"Expected a positive cut-off frequency for the {what}, got "
+                         f"{cutoff_hz!r}")
+    nyquist = 0.5 * fps
+    if cutoff_hz >= nyquist:
+        warnings.warn(f"{what}: cut-off {cutoff_hz:g} Hz is not below the Nyquist frequency "
+                      f"{nyquist:g} Hz of {fps:g} frames/s; not smoothed", stacklevel=2)
+        return x
+    sos = signal.butter(order, cutoff_hz / nyquist, output="sos")
+    padlen = 3 * (2 * len(sos) + 1)
+    flat = x.reshape(len(x), -1)
+    ok = np.all(np.isfinite(flat), axis=1)
+    short = 0
+    for a, b in _finite_runs(ok):
+        if b - a <= padlen:
+            short += 1
+            continue
+        flat[a:b] = signal.sosfiltfilt(sos, flat[a:b], axis=0)
+    if short:
+        warnings.warn(f"{what}: {short} run{'s' if short > 1 else ''} of frames between gaps "
+                      f"shorter than {padlen + 1} frames left unsmoothed", stacklevel=2)
+    return flat.reshape(x.shape)
+
+
+def _continuous_quaternions(q: np.ndarray) -> np.ndarray:
+    """Quaternions (N, 4) with signs chosen so that neighbours lie in one hemisphere.
+
+    q and -q are one rotation: filtering the components across a sign flip would make a
+    spike, so each quaternion is flipped to agree with the last finite one before it.
+    """
+    q = np.array(q, dtype=float, copy=True)
+    ok = np.all(np.isfinite(q), axis=1)
+    idx = np.flatnonzero(ok)
+    if len(idx) < 2:
+        return q
+    d = np.sum(q[idx[1:]] * q[idx[:-1]], axis=1)
+    flips = np.concatenate([[1.0], np.cumprod(np.where(d < 0, -1.0, 1.0))])
+    q[idx] *= flips[:, None]
+    return q
+
+
+def _unwrap_runs(a: np.ndarray) -> np.ndarray:
+    """``np.unwrap`` along axis 0 within each run of finite rows (NaN rows are gaps)."""
+    a = np.array(a, dtype=float, copy=True)
+    ok = np.all(np.isfinite(a.reshape(len(a), -1)), axis=1)
+    for i, j in _finite_runs(ok):
+        a[i:j] = np.unwrap(a[i:j], axis=0)
+    return a
+
+
+def smooth_poses(poses, fps: float, *, wing_cutoff_hz: float = 1000.0,
+                 body_cutoff_hz: float = 250.0, order: int = 4,
+                 beta: float = np.deg2rad(STROKE_PLANE_DEG)) -> np.ndarray:
+    """Poses (N, 15) low-passed with a zero-phase Butterworth filter (DESIGN.md state).
+
+    Position and body orientation use ``body_cutoff_hz``, the wings ``wing_cutoff_hz``.
+    Orientations are filtered in representations without jumps: the body as a
+    sign-continuous quaternion (renormalised), which has no wrap at +-180 deg and no
+    gimbal lock; each wing as its unwrapped stroke position, deviation and rotation about
+    the span, which a wingbeat moves almost sinusoidally (filtering the wing's quaternion
+    components instead would distort the stroke: they are not linear in the angles). NaN
+    rows (lost frames) stay NaN.
+    """
+    poses = np.asarray(poses, dtype=float)
+    if poses.ndim != 2 or poses.shape[1] != 15:
+        raise InputError(f"Expected poses with shape (N, 15), got {poses.shape}")
+    out = np.full_like(poses, np.nan)
+    ok = np.all(np.isfinite(poses), axis=1)
+    src = np.where(ok[:, None], poses, np.nan)
+    out[:, :3] = smooth_series(src[:, :3], fps, body_cutoff_hz, order=order,
+                               what="body position")
+    q = smooth_series(_continuous_quaternions(src[:, 3:7]), fps, body_cutoff_hz, order=order,
+                      what="body orientation")
+    out[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    for sl, side in ((slice(7, 11), "left_wing"), (slice(11, 15), "right_wing")):
+        ang = np.full((len(poses), 3), np.nan)
+        if ok.any():
+            ang[ok] = wing_angles(src[ok, sl], side, beta)
+        ang = smooth_series(_unwrap_runs(ang), fps, wing_cutoff_hz, order=order,
+                            what=side.replace("_", " "))
+        good = np.all(np.isfinite(ang), axis=1)
+        if good.any():
+            out[good, sl] = wing_quaternion(ang[good, 0], ang[good, 1], ang[good, 2], side,
+                                            beta)
+    return out
+
+
+def landmark_kinematics(points: dict, fps: float, *, first_frame: int = 0,
+                        up=(0.0, 0.0, 1.0), beta: float = np.deg2rad(STROKE_PLANE_DEG)
+                        ) -> dict[str, np.ndarray]:
+    """kinematics.csv columns from the six landmarks (name -> (N, 3) world points).
+
+    What a manual digitizer measures: the body frame from head, tail and hinges (x from
+    tail to head, y towards the right hinge), position = the head-tail midpoint, each
+    wing's span from hinge to tip. Points give no rotation about the span: the angle of
+    attack is NaN. Frames with a missing point are NaN.
+    """
+    try:
+        P = {k: np.asarray(points[k], dtype=float) for k in (
+            "head", "tail", "left_hinge", "left_tip", "right_hinge", "right_tip")}
+    except KeyError as exc:
+        raise InputError(f"Expected the six landmarks, missing {exc.args[0]!r}") from None
+    n = len(P["head"])
+    x = P["head"] - P["tail"]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x /= np.linalg.norm(x, axis=1, keepdims=True)
+        lr = P["right_hinge"] - P["left_hinge"]
+        y = lr - np.sum(lr * x, axis=1, keepdims=True) * x
+        y /= np.linalg.norm(y, axis=1, keepdims=True)
+    z = np.cross(x, y)
+    Rb = np.stack([x, y, z], axis=-1)
+    ok = np.all(np.isfinite(Rb.reshape(n, 9)), axis=1)
+    for k in P:
+        ok &= np.all(np.isfinite(P[k]), axis=1)
+    frames = np.arange(first_frame, first_frame + n)
+    mid = 0.5 * (P["head"] + P["tail"])
+    out: dict[str, np.ndarray] = {"frame": frames, "time_s": frames / fps,
+                                  "x": mid[:, 0], "y": mid[:, 1], "z": mid[:, 2]}
+    ypr = np.full((n, 3), np.nan)
+    if ok.any():
+        q = Rotation.from_matrix(Rb[ok]).as_quat()
+        ypr[ok] = body_angles(q, up)
+    out["body_roll_deg"] = np.rad2deg(ypr[:, 2])
+    out["body_pitch_deg"] = np.rad2deg(ypr[:, 1])
+    out["body_yaw_deg"] = np.rad2deg(ypr[:, 0])
+    axes = stroke_plane_axes(beta)
+    for side in ("left", "right"):
+        span = P[f"{side}_tip"] - P[f"{side}_hinge"]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = np.einsum("nji,nj->ni", Rb, span)
+            u /= np.linalg.norm(u, axis=1, keepdims=True)
+        theta = np.arctan2(u @ axes[0], np.abs(u @ axes[1]))
+        phi = np.arcsin(np.clip(-(u @ axes[2]), -1.0, 1.0))
+        out[f"{side}_stroke_deg"] = np.where(ok, np.rad2deg(theta), np.nan)
+        out[f"{side}_deviation_deg"] = np.where(ok, np.rad2deg(phi), np.nan)
+        out[f"{side}_aoa_deg"] = np.full(n, np.nan)
     return out

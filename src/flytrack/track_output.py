@@ -1,4 +1,5 @@
-"""Writing a tracked recording: pose.csv, track.h5 and kinematics.csv (DESIGN.md names).
+"""Writing a tracked recording: pose.csv, track.h5 (DESIGN.md names) and the kinematics
+outputs of :mod:`flytrack.analysis` (kinematics.csv, strokes.csv, summary.json).
 
 Every file is written under a temporary name and renamed, so a result is whole or absent.
 """
@@ -12,19 +13,24 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .analysis import KINEMATICS_OUTPUTS, TrackPoses, run_kinematics
 from .io import POSE_COLUMNS, atomic_path, check_outputs, write_table
-from .kinematics import KINEMATICS_COLUMNS, pose_kinematics
 from .track import TrackResult
 
 __all__ = ["OUTPUTS", "POSE_FILE_COLUMNS", "write_track"]
 
 POSE_FILE_COLUMNS = POSE_COLUMNS + ("residual_px", "status")
-OUTPUTS = ("pose.csv", "track.h5", "kinematics.csv")
+OUTPUTS = ("pose.csv", "track.h5") + KINEMATICS_OUTPUTS
 
 
 def write_track(result: TrackResult, out: str | Path, *, up=(0.0, 0.0, 1.0),
-                options: dict | None = None, overwrite: bool = False) -> dict[str, Path]:
-    """Write the three result files of a track into folder ``out``; return their paths."""
+                options: dict | None = None, overwrite: bool = False,
+                wing_cutoff_hz: float = 1000.0, body_cutoff_hz: float = 250.0
+                ) -> dict[str, Path]:
+    """Write the result files of a track (OUTPUTS) into folder ``out``; return their paths.
+
+    Frames whose status is ``lost`` are gaps in the kinematics.
+    """
     import h5py
 
     out = Path(out)
@@ -38,15 +44,6 @@ def write_track(result: TrackResult, out: str | Path, *, up=(0.0, 0.0, 1.0),
     data["residual_px"] = result.residual_px
     data["status"] = np.asarray(result.status, dtype=object)
     write_table(out / "pose.csv", POSE_FILE_COLUMNS, data)
-    first = int(result.frames[0]) if n else 0
-    kin_states = result.state.copy()
-    bad = np.array([s in ("lost",) for s in result.status], bool)
-    kin_states[bad] = np.nan
-    kin = pose_kinematics(kin_states, result.fps, first_frame=first, up=up) if n else {
-        c: np.zeros(0) for c in KINEMATICS_COLUMNS}
-    kin["frame"] = result.frames
-    kin["time_s"] = times
-    write_table(out / "kinematics.csv", KINEMATICS_COLUMNS, kin)
     with atomic_path(out / "track.h5") as tmp:
         with h5py.File(tmp, "w") as f:
             f.create_dataset("frame", data=result.frames)
@@ -60,9 +57,17 @@ def write_track(result: TrackResult, out: str | Path, *, up=(0.0, 0.0, 1.0),
             f.create_dataset("status", data=np.asarray(result.status, dtype="S"))
             f.attrs["cameras"] = json.dumps(result.camera_names)
             f.attrs["fps"] = result.fps
+            f.attrs["up"] = json.dumps([float(v) for v in up])
             f.attrs["shape"] = json.dumps(asdict(result.shape))
             f.attrs["flytrack_version"] = __version__
             f.attrs["options"] = json.dumps(options or {}, default=str)
             f.attrs["message"] = result.message
             f.attrs["state_layout"] = "T(3) Qb(4) Qlw(4) Qrw(4), quaternions x y z w"
-    return {name: out / name for name in OUTPUTS}
+    if n:
+        state = result.state.copy()
+        state[np.array([s == "lost" for s in result.status], bool)] = np.nan
+        poses = TrackPoses(np.asarray(result.frames, int), state, float(result.fps),
+                           tuple(float(v) for v in up), result.shape)
+        run_kinematics(out, poses=poses, overwrite=True, wing_cutoff_hz=wing_cutoff_hz,
+                       body_cutoff_hz=body_cutoff_hz)
+    return {name: out / name for name in OUTPUTS if (out / name).exists()}

@@ -1,0 +1,168 @@
+"""From a track's pose.csv to what a biologist publishes: kinematics.csv, strokes.csv and
+summary.json (``flytrack kinematics OUT``, also run at the end of ``flytrack track``).
+
+Lost frames (status ``lost``, empty cells, or frames missing from pose.csv) are gaps: they
+stay empty in every output and nothing is interpolated across them.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import RecordingError
+from .io import POSE_COLUMNS, atomic_path, check_outputs, read_csv_columns, write_table
+from .kinematics import KINEMATICS_COLUMNS, pose_kinematics, smooth_poses
+from .model import FlyShape
+from .strokes import STROKE_COLUMNS, flight_summary, stroke_table
+
+__all__ = ["KINEMATICS_OUTPUTS", "TrackPoses", "kinematics_from_poses", "read_strokes",
+           "read_track", "run_kinematics"]
+
+KINEMATICS_OUTPUTS = ("kinematics.csv", "strokes.csv", "summary.json")
+_STATES = POSE_COLUMNS[2:]
+
+
+@dataclass
+class TrackPoses:
+    """The poses of a track on a gap-free frame grid (missing or lost frames are NaN)."""
+
+    frames: np.ndarray  # (N,) int, consecutive
+    state: np.ndarray  # (N, 15)
+    fps: float
+    up: tuple[float, float, float]
+    shape: FlyShape
+
+
+def _statuses(path: Path) -> list[str] | None:
+    import csv
+
+    with path.open(newline="") as fh:
+        reader = csv.reader(fh)
+        header = [c.strip() for c in next(reader, [])]
+        if "status" not in header:
+            return None
+        k = header.index("status")
+        return [r[k].strip() if k < len(r) else "" for r in reader]
+
+
+def read_track(out: str | Path, *, fps: float | None = None, up=None) -> TrackPoses:
+    """The poses of ``out/pose.csv`` (or a pose.csv file itself), with rate, up and shape.
+
+    The frame rate, up direction and shape come from ``track.h5`` beside it when there is
+    one; ``fps`` and ``up`` given here win. Without either, the rate is read from the
+    time_s column.
+    """
+    out = Path(out)
+    pose = out / "pose.csv" if out.is_dir() else out
+    if not pose.exists():
+        raise RecordingError(f"{pose}: no such file; expected the pose.csv of a track")
+    cols = read_csv_columns(pose, POSE_COLUMNS, what="pose file")
+    status = _statuses(pose)
+    h5 = pose.parent / "track.h5"
+    shape = FlyShape()
+    h5_fps, h5_up = None, None
+    if h5.exists():
+        import h5py
+
+        with h5py.File(h5, "r") as f:
+            h5_fps = float(f.attrs["fps"]) if "fps" in f.attrs else None
+            if "up" in f.attrs:
+                h5_up = tuple(float(v) for v in json.loads(f.attrs["up"]))
+            if "shape" in f.attrs:
+                shape = FlyShape(**json.loads(f.attrs["shape"]))
+    frames = cols["frame"]
+    if len(frames) == 0:
+        raise RecordingError(f"{pose}: no rows; expected one row per tracked frame")
+    if not np.all(np.isfinite(frames)) or np.any(frames != np.round(frames)):
+        raise RecordingError(f"{pose}: the frame column must hold whole numbers")
+    frames = frames.astype(int)
+    if np.any(np.diff(frames) <= 0):
+        raise RecordingError(f"{pose}: frames must increase from row to row")
+    fps = fps or h5_fps
+    if fps is None:
+        dt = np.diff(cols["time_s"]) / np.diff(frames) if len(frames) > 1 else np.array([])
+        dt = dt[np.isfinite(dt)]
+        if not len(dt) or not np.median(dt) > 0:
+            raise RecordingError(f"{pose}: cannot tell the frame rate from time_s; pass --fps")
+        fps = float(1.0 / np.median(dt))
+    grid = np.arange(frames[0], frames[-1] + 1)
+    state = np.full((len(grid), 15), np.nan)
+    rows = np.column_stack([cols[c] for c in _STATES])
+    if status is not None:
+        rows[np.array([s == "lost" for s in status], bool)] = np.nan
+    state[frames - frames[0]] = rows
+    return TrackPoses(grid, state, float(fps), tuple(up or h5_up or (0.0, 0.0, 1.0)), shape)
+
+
+def kinematics_from_poses(poses: TrackPoses, *, wing_cutoff_hz: float = 1000.0,
+                          body_cutoff_hz: float = 250.0, smooth: bool = True
+                          ) -> dict[str, np.ndarray]:
+    """kinematics.csv columns of a track, smoothed (zero-phase Butterworth) unless asked."""
+    state = poses.state
+    if smooth:
+        state = smooth_poses(state, poses.fps, wing_cutoff_hz=wing_cutoff_hz,
+                             body_cutoff_hz=body_cutoff_hz)
+    kin = pose_kinematics(state, poses.fps, first_frame=int(poses.frames[0]), up=poses.up)
+    kin["frame"] = poses.frames
+    return kin
+
+
+def run_kinematics(out: str | Path, *, fps: float | None = None, up=None,
+                   wing_cutoff_hz: float = 1000.0, body_cutoff_hz: float = 250.0,
+                   smooth: bool = True, overwrite: bool = False,
+                   poses: TrackPoses | None = None) -> dict:
+    """Write kinematics.csv, strokes.csv and summary.json into track folder ``out``.
+
+    Returns the summary. Warnings (runs too short to smooth, no wingbeat) are not issued
+    but collected into the summary's ``warnings`` list, for the caller to show.
+    """
+    out = Path(out)
+    check_outputs(out, KINEMATICS_OUTPUTS, overwrite=overwrite)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        poses = poses or read_track(out, fps=fps, up=up)
+        kin = kinematics_from_poses(poses, wing_cutoff_hz=wing_cutoff_hz,
+                                    body_cutoff_hz=body_cutoff_hz, smooth=smooth)
+        strokes = stroke_table(kin, poses.fps)
+        summary = flight_summary(kin, strokes, poses.fps)
+    messages = [str(w.message) for w in caught]
+    summary["lost_frames"] = int((~np.all(np.isfinite(poses.state), axis=1)).sum())
+    summary["smoothing"] = ({"filter": "Butterworth, order 4, zero phase (forward-backward)",
+                             "wing_cutoff_hz": wing_cutoff_hz,
+                             "body_cutoff_hz": body_cutoff_hz} if smooth else None)
+    summary["warnings"] = messages
+    write_table(out / "kinematics.csv", KINEMATICS_COLUMNS, kin)
+    table = {c: np.array([r[c] for r in strokes], dtype=object if c == "wing" else None)
+             for c in STROKE_COLUMNS}
+    write_table(out / "strokes.csv", STROKE_COLUMNS, table if strokes else
+                {c: np.zeros(0) for c in STROKE_COLUMNS})
+    with atomic_path(out / "summary.json") as tmp:
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def read_strokes(path: str | Path) -> list[dict]:
+    """The rows of a strokes.csv (STROKE_COLUMNS) as dicts of numbers (and the wing)."""
+    import csv
+
+    path = Path(path)
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read the stroke table ({exc.strerror})") from None
+    out = []
+    for i, r in enumerate(rows):
+        missing = [c for c in STROKE_COLUMNS if c not in r]
+        if missing:
+            raise RecordingError(f"{path}: missing column {missing[0]!r} of a stroke table")
+        try:
+            out.append({c: (r[c] if c == "wing" else float(r[c])) for c in STROKE_COLUMNS})
+        except ValueError:
+            raise RecordingError(f"{path}: line {i + 2}: expected numbers") from None
+    return out
