@@ -64,6 +64,14 @@ class Camera:
         Image size in pixels.
     name : str
         The camera's name (its frame folder in a recording).
+    dist : sequence of floats, optional
+        Lens distortion, OpenCV's (Bouguet's) coefficients ``k1, k2, p1, p2[, k3]``. Empty:
+        none. With distortion, :meth:`project` gives the distorted (recorded) pixel and
+        :meth:`rays` undistorts pixels before making rays.
+    dist_K : (3, 3) array, optional
+        The intrinsic matrix in which ``dist`` is defined, when it is not ``K``
+        (MultiCamSelfCal refines its intrinsics apart from its projection matrices):
+        ``raw = dist_K . distort(dist_K^-1 . K [R | t] X)``.
     """
 
     K: np.ndarray
@@ -72,6 +80,8 @@ class Camera:
     width: int
     height: int
     name: str = "cam"
+    dist: tuple = ()
+    dist_K: np.ndarray | None = None
     _Kinv: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -108,6 +118,56 @@ class Camera:
         kinv = np.linalg.solve(K, np.eye(3))
         kinv.setflags(write=False)
         object.__setattr__(self, "_Kinv", kinv)
+        dist = tuple(float(v) for v in np.ravel(np.asarray(self.dist, dtype=float)))
+        if len(dist) not in (0, 4, 5) or not np.all(np.isfinite(dist)):
+            raise CalibrationError(
+                f"Expected camera {self.name!r} distortion k1, k2, p1, p2[, k3] (4 or 5 finite "
+                f"numbers), got {list(dist)}")
+        if not any(dist):
+            dist = ()
+        object.__setattr__(self, "dist", dist)
+        if self.dist_K is not None or dist:
+            dk = K if self.dist_K is None else _as_matrix(self.dist_K, (3, 3),
+                                                           f"camera {self.name!r} dist_K")
+            dk = np.array(dk)
+            dk.setflags(write=False)
+            object.__setattr__(self, "dist_K", dk if dist else None)
+
+    @property
+    def has_distortion(self) -> bool:
+        return bool(self.dist)
+
+    def distort(self, ideal: np.ndarray) -> np.ndarray:
+        """Ideal (pinhole) pixels (..., 2) -> recorded pixels, through the lens distortion."""
+        p = np.asarray(ideal, dtype=float)
+        if not self.dist:
+            return p
+        k1, k2, p1, p2, k3 = (self.dist + (0.0,))[:5]
+        Kd = self.dist_K
+        x = (p[..., 0] - Kd[0, 2] - Kd[0, 1] * (p[..., 1] - Kd[1, 2]) / Kd[1, 1]) / Kd[0, 0]
+        y = (p[..., 1] - Kd[1, 2]) / Kd[1, 1]
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return np.stack([Kd[0, 0] * xd + Kd[0, 1] * yd + Kd[0, 2], Kd[1, 1] * yd + Kd[1, 2]],
+                        axis=-1)
+
+    def undistort(self, pixels: np.ndarray) -> np.ndarray:
+        """Recorded pixels (..., 2) -> ideal pinhole pixels (OpenCV's iterative inverse)."""
+        p = np.asarray(pixels, dtype=float)
+        if not self.dist:
+            return p
+        import cv2
+
+        flat = p.reshape(-1, 1, 2)
+        ok = np.all(np.isfinite(flat[:, 0]), axis=1)
+        out = np.full(flat.shape, np.nan)
+        if ok.any():
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+            out[ok] = cv2.undistortPoints(flat[ok], self.dist_K, np.array(self.dist), R=None,
+                                          P=self.dist_K, criteria=crit)
+        return out.reshape(p.shape)
 
     # -- derived quantities ------------------------------------------------------------
     @property
@@ -127,7 +187,7 @@ class Camera:
 
     def with_size(self, width: int, height: int) -> Camera:
         """The same camera with another image size."""
-        return Camera(self.K, self.R, self.t, width, height, self.name)
+        return Camera(self.K, self.R, self.t, width, height, self.name, self.dist, self.dist_K)
 
     # -- geometry ----------------------------------------------------------------------
     def to_camera(self, points_world: np.ndarray) -> np.ndarray:
@@ -140,7 +200,8 @@ class Camera:
         Xc = self.to_camera(points_world)
         x = Xc @ self.K.T
         with np.errstate(divide="ignore", invalid="ignore"):
-            return x[..., :2] / x[..., 2:3]
+            ideal = x[..., :2] / x[..., 2:3]
+        return self.distort(ideal) if self.dist else ideal
 
     def depth(self, points_world: np.ndarray) -> np.ndarray:
         """Depth along the optical axis of world points (..., 3) -> (...)."""
@@ -155,6 +216,8 @@ class Camera:
         e = np.asarray(pixels, dtype=float)
         if e.shape[-1] != 2:
             raise InputError(f"Expected pixels with shape (..., 2), got shape {e.shape}")
+        if self.dist:
+            e = self.undistort(e)
         eh = np.concatenate([e, np.ones(e.shape[:-1] + (1,))], axis=-1)
         d = eh @ (self.R.T @ self._Kinv).T
         n = d / np.linalg.norm(d, axis=-1, keepdims=True)
@@ -453,17 +516,18 @@ def read_calibration_toml(path: str | Path) -> list[Camera]:
         raise CalibrationError(f"{path}: expected one or more [[cameras]] tables, got none")
     out = []
     for i, c in enumerate(cams, start=1):
-        unknown = set(c) - _TOML_CAMERA_KEYS
+        unknown = set(c) - _TOML_CAMERA_KEYS - {"dist", "dist_K"}
         if unknown:
             raise CalibrationError(
                 f"{path}: camera {i} has unknown key {sorted(unknown)[0]!r}; "
-                f"expected {sorted(_TOML_CAMERA_KEYS)}"
+                f"expected {sorted(_TOML_CAMERA_KEYS | {'dist', 'dist_K'})}"
             )
         missing = _TOML_CAMERA_KEYS - set(c)
         if missing:
             raise CalibrationError(f"{path}: camera {i} is missing key {sorted(missing)[0]!r}")
         try:
-            out.append(Camera(c["K"], c["R"], c["t"], c["width"], c["height"], str(c["name"])))
+            out.append(Camera(c["K"], c["R"], c["t"], c["width"], c["height"], str(c["name"]),
+                              tuple(c.get("dist", ())), c.get("dist_K")))
         except (InputError, CalibrationError) as exc:
             raise CalibrationError(f"{path}: camera {i}: {exc}") from None
     return out

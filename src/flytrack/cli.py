@@ -317,6 +317,71 @@ def plot(outs, output, stroke_list, overwrite):
         click.echo(f"wrote {p}")
 
 
+@cli.group(cls=_Group)
+def calib():
+    """Convert and check camera calibrations."""
+
+
+def _parse_sizes(spec):
+    from .errors import InputError
+
+    if not spec:
+        return None
+    try:
+        return [tuple(int(v) for v in s.lower().split("x")) for s in spec.split(",")]
+    except ValueError:
+        raise InputError(f"--sizes: expected WIDTHxHEIGHT,... e.g. 512x512,512x512, got "
+                         f"{spec!r}") from None
+
+
+@calib.command("convert")
+@click.argument("source", type=click.Path(path_type=Path))
+@click.argument("target", type=click.Path(path_type=Path))
+@click.option("--to", "fmt", type=click.Choice(["dlt", "anipose", "flytrack"]), default=None,
+              help="Format to write (default: from TARGET's name: .csv DLT, .toml flytrack).")
+@click.option("--sizes", default=None,
+              help="Image sizes WIDTHxHEIGHT per camera, comma-separated (a DLT file has none).")
+@click.option("--pixel-origin", type=click.Choice(["top-left", "bottom-left"]),
+              default="top-left", show_default=True,
+              help="Pixel origin of a DLT file read or written (DLTdv, easyWand: bottom-left).")
+@click.option("--overwrite", is_flag=True, help="Replace TARGET if it exists.")
+def calib_convert(source, target, fmt, sizes, pixel_origin, overwrite):
+    """Convert calibration SOURCE (DLT CSV, MultiCamSelfCal folder, anipose or flytrack TOML)."""
+    from .calibration import detect_format, read_any_calibration, write_any_calibration
+    from .errors import OutputExistsError
+
+    if target.exists() and not overwrite:
+        raise OutputExistsError(f"{target}: already exists (pass --overwrite to replace it)")
+    src_fmt = detect_format(source)
+    cams = read_any_calibration(source, sizes=_parse_sizes(sizes),
+                                pixel_origin=pixel_origin if src_fmt == "dlt" else "top-left")
+    fmt = fmt or ("dlt" if target.suffix.lower() == ".csv" else "flytrack")
+    write_any_calibration(target, cams, fmt, pixel_origin=pixel_origin)
+    click.echo(f"wrote {len(cams)} cameras from {source} ({src_fmt}) to {target} ({fmt})")
+
+
+@calib.command("check")
+@click.argument("recording", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+              help="PNG picture of the rig (default: RECORDING/rig.png).")
+@click.option("--overwrite", is_flag=True, help="Replace the picture if it exists.")
+def calib_check(recording, output, overwrite):
+    """Reprojection error of the init points per camera, and a picture of the rig."""
+    from .calibration_check import check_recording_calibration
+    from .errors import OutputExistsError
+    from .io import load_recording
+
+    rec = load_recording(recording)
+    base = rec.path if rec.path.is_dir() else rec.path.parent
+    output = output or base / "rig.png"
+    if output.exists() and not overwrite:
+        raise OutputExistsError(f"{output}: already exists (pass --overwrite to replace it)")
+    report = check_recording_calibration(rec, output)
+    for line in report:
+        click.echo(line)
+    click.echo(f"wrote {output}")
+
+
 @cli.command()
 @click.argument("recording", type=click.Path(path_type=Path))
 def info(recording):

@@ -26,7 +26,6 @@ from .camera import (
     Camera,
     pixel_origin_matrix,
     read_calibration,
-    read_calibration_toml,
     read_dlt_csv,
 )
 from .errors import OutputExistsError, RecordingError
@@ -248,11 +247,18 @@ def open_frames(spec: str, base: Path, *, context: str) -> FrameSource:
         raise RecordingError(f"{context}: frames {spec!r}: no such file or folder ({path})")
     if path.is_dir():
         return open_frames(str(Path(spec) / "*"), base, context=context)
-    if path.suffix.lower() in TIFF_SUFFIXES:
+    suffix = path.suffix.lower()
+    if suffix in TIFF_SUFFIXES:
         return MultiPageTiff(path)
+    from .sources import MRAW_SUFFIXES, VIDEO_SUFFIXES, MrawFile, VideoFile
+
+    if suffix in MRAW_SUFFIXES:
+        return MrawFile(path)
+    if suffix in VIDEO_SUFFIXES:
+        return VideoFile(path)
     raise RecordingError(
-        f"{context}: frames {spec!r}: expected an image glob or a multi-page TIFF, "
-        f"got a {path.suffix or 'suffix-less'} file"
+        f"{context}: frames {spec!r}: expected an image glob, a multi-page TIFF, a Photron "
+        f".mraw/.cih/.cihx or a video file, got a {path.suffix or 'suffix-less'} file"
     )
 
 
@@ -344,7 +350,9 @@ class Recording:
                 f"{path}: expected a background of the frames' size {src.shape[1]}x"
                 f"{src.shape[0]}, got {img.shape[1]}x{img.shape[0]}"
             )
-        return img.astype(np.float32) / np.float32(np.iinfo(img.dtype).max)
+        # a background saved like the frames (same container) has the frames' full white
+        white = src.max_value if img.dtype == src.dtype else float(np.iinfo(img.dtype).max)
+        return img.astype(np.float32) / np.float32(white)
 
 
 def _toml_error(path: Path, msg: str) -> RecordingError:
@@ -431,23 +439,28 @@ def load_recording(path: str | Path) -> Recording:
 
 
 def _read_cameras(calib_path: Path, sizes, names, origin, *, context: Path) -> list[Camera]:
-    """Cameras of a recording from its DLT CSV or calibration.toml, checked against it."""
-    if calib_path.suffix.lower() == ".toml":
-        found = read_calibration_toml(calib_path)
-    else:
+    """Cameras of a recording from any calibration flytrack reads, checked against it."""
+    from dataclasses import replace
+
+    from .calibration import detect_format, read_any_calibration
+
+    fmt = detect_format(calib_path)
+    if fmt == "dlt":
         found = read_dlt_csv(calib_path)
-    if len(found) != len(names):
-        raise RecordingError(
-            f"{context}: {calib_path.name} has {len(found)} cameras but recording.toml lists "
-            f"{len(names)}"
-        )
-    if calib_path.suffix.lower() != ".toml":
+        if len(found) != len(names):
+            raise RecordingError(
+                f"{context}: {calib_path.name} has {len(found)} cameras but recording.toml "
+                f"lists {len(names)}")
         return read_calibration(calib_path, sizes=sizes, names=names, pixel_origin=origin)
     if origin != "top-left":
         raise RecordingError(
             f"{context}: pixel_origin {origin!r} applies to DLT files; {calib_path.name} is "
-            "flytrack's own calibration, always top-left"
-        )
+            f"a {fmt} calibration, in top-left pixels")
+    found = read_any_calibration(calib_path, sizes=sizes if fmt == "multicamselfcal" else None)
+    if len(found) != len(names):
+        raise RecordingError(
+            f"{context}: {calib_path.name} has {len(found)} cameras but recording.toml lists "
+            f"{len(names)}")
     out = []
     for cam, (w, h), name in zip(found, sizes, names, strict=True):
         if (cam.width, cam.height) != (w, h):
@@ -455,7 +468,7 @@ def _read_cameras(calib_path: Path, sizes, names, origin, *, context: Path) -> l
                 f"{context}: camera {name!r}: {calib_path.name} is for {cam.width}x{cam.height} "
                 f"images, its frames are {w}x{h}"
             )
-        out.append(Camera(cam.K, cam.R, cam.t, w, h, name))
+        out.append(replace(cam, name=name))
     return out
 
 

@@ -71,6 +71,11 @@ def _flap_onset(seg: np.ndarray, first: tuple[int, int], prom: float, tol: float
     m = float(pre.min())
     if seg[i] - m < prom:
         return None
+    # measured wings at rest jitter: widen the tolerance to the jitter of the low samples
+    low = pre[pre <= m + 0.1 * (seg[i] - m)]
+    if len(low) >= 5:
+        d2 = np.abs(np.diff(low, 2))
+        tol = max(tol, 4 * 1.4826 * float(np.median(d2)) / np.sqrt(6))
     near = np.flatnonzero(pre <= m + tol)
     if len(near) < 3:
         return None
