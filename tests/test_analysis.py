@@ -177,6 +177,14 @@ def test_track_outputs_kinematics_strokes_and_summary(tmp_path):
     f = np.degrees(traj.params["left_wing"]["amplitude"])
     assert abs(summary["stroke_amplitude_deg"] - f) < 3.0
     assert 200 < summary["wingbeat_frequency_hz"] < 290
+    import h5py
+
+    with h5py.File(out / "kinematics.h5") as f:
+        assert f["kinematics/left_stroke_deg"].attrs["unit"] == "degree"
+        assert f["strokes/frequency_hz"].attrs["unit"] == "hertz"
+        assert len(f["strokes/wing"]) == len(strokes)
+        assert len(json.loads(f.attrs["inputs_sha256"])["pose.csv"]) == 64
+        assert f.attrs["flytrack_version"]
     # a second run keeps the outputs unless asked
     with pytest.raises(Exception, match="already holds kinematics.csv"):
         run_kinematics(out)

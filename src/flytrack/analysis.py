@@ -20,10 +20,11 @@ from .kinematics import KINEMATICS_COLUMNS, pose_kinematics, smooth_poses
 from .model import FlyShape
 from .strokes import STROKE_COLUMNS, flight_summary, stroke_table
 
-__all__ = ["KINEMATICS_OUTPUTS", "TrackPoses", "kinematics_from_poses", "read_strokes",
+__all__ = ["KINEMATICS_OUTPUTS", "TrackPoses", "file_checksum", "kinematics_from_poses",
+           "read_strokes", "recording_checksums",
            "read_track", "run_kinematics"]
 
-KINEMATICS_OUTPUTS = ("kinematics.csv", "strokes.csv", "summary.json")
+KINEMATICS_OUTPUTS = ("kinematics.csv", "strokes.csv", "summary.json", "kinematics.h5")
 _STATES = POSE_COLUMNS[2:]
 
 
@@ -143,7 +144,66 @@ def run_kinematics(out: str | Path, *, fps: float | None = None, up=None,
                 {c: np.zeros(0) for c in STROKE_COLUMNS})
     with atomic_path(out / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    _write_kinematics_h5(out, kin, strokes, summary)
     return summary
+
+
+def file_checksum(path: str | Path) -> str:
+    """SHA-256 of a file, hex."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with Path(path).open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _unit(column: str) -> str:
+    if column.endswith("_deg"):
+        return "degree"
+    if column.endswith("_s"):
+        return "second"
+    if column.endswith("_ms"):
+        return "millisecond"
+    if column.endswith("_hz"):
+        return "hertz"
+    if column in ("x", "y", "z"):
+        return "millimetre (calibration units)"
+    return "1"
+
+
+def _write_kinematics_h5(out: Path, kin: dict, strokes: list[dict], summary: dict) -> None:
+    """kinematics.h5: the kinematics and stroke tables with units, and their provenance."""
+    import h5py
+
+    from . import __version__
+
+    with atomic_path(out / "kinematics.h5") as tmp:
+        with h5py.File(tmp, "w") as f:
+            g = f.create_group("kinematics")
+            for c in KINEMATICS_COLUMNS:
+                d = g.create_dataset(c, data=np.asarray(kin[c]))
+                d.attrs["unit"] = _unit(c)
+            s = f.create_group("strokes")
+            for c in STROKE_COLUMNS:
+                vals = [r[c] for r in strokes]
+                data = np.asarray(vals, dtype="S8" if c == "wing" else float)
+                s.create_dataset(c, data=data).attrs["unit"] = _unit(c)
+            f.attrs["flytrack_version"] = __version__
+            f.attrs["summary"] = json.dumps(summary)
+            f.attrs["conventions"] = ("angles as DESIGN.md: stroke plane 62 deg, body yaw/"
+                                      "pitch/roll intrinsic Z-Y-X against the level frame")
+            inputs = {}
+            for name in ("pose.csv", "track.h5"):
+                if (out / name).exists():
+                    inputs[name] = file_checksum(out / name)
+            h5 = out / "track.h5"
+            if h5.exists():
+                with h5py.File(h5, "r") as t:
+                    f.attrs["track_options"] = t.attrs.get("options", "{}")
+                    inputs.update(json.loads(t.attrs.get("inputs_sha256", "{}")))
+            f.attrs["inputs_sha256"] = json.dumps(inputs)
 
 
 def read_strokes(path: str | Path) -> list[dict]:
@@ -165,4 +225,21 @@ def read_strokes(path: str | Path) -> list[dict]:
             out.append({c: (r[c] if c == "wing" else float(r[c])) for c in STROKE_COLUMNS})
         except ValueError:
             raise RecordingError(f"{path}: line {i + 2}: expected numbers") from None
+    return out
+
+
+def recording_checksums(recording_toml: str | Path) -> dict[str, str]:
+    """SHA-256 of a recording's description, calibration and init points files."""
+    import tomllib
+
+    path = Path(recording_toml)
+    if path.is_dir():
+        path = path / "recording.toml"
+    out = {path.name: file_checksum(path)}
+    doc = tomllib.loads(path.read_text())
+    for key in ("calibration", "init_points"):
+        if key in doc:
+            p = path.parent / str(doc[key])
+            if p.is_file():
+                out[str(doc[key])] = file_checksum(p)
     return out

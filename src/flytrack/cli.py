@@ -123,6 +123,7 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite):
 
     from tqdm import tqdm
 
+    from .analysis import recording_checksums
     from .io import check_outputs, load_recording, parse_frame_range
     from .track import track_recording
     from .track_output import OUTPUTS, write_track
@@ -137,7 +138,8 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite):
     seconds = time.perf_counter() - t0
     options = {"frames": f"{frames.start}:{frames.stop}", "prior": [str(p) for p in prior_files]
                or ("none" if no_prior else "default")}
-    paths = write_track(result, output, up=rec.up, options=options, overwrite=overwrite)
+    paths = write_track(result, output, up=rec.up, options=options, overwrite=overwrite,
+                        inputs=recording_checksums(rec.path))
     return result, paths, seconds
 
 
@@ -315,6 +317,47 @@ def plot(outs, output, stroke_list, overwrite):
             click.echo(f"warning: {name}: fewer than three strokes; left out", err=True)
     for p in write_figure(fig, stem):
         click.echo(f"wrote {p}")
+
+
+@cli.command()
+@click.argument("recordings", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
+              help="Folder for one result folder per recording and batch_summary.csv.")
+@click.option("--scheduler", default=None, help="Address of a running Dask scheduler "
+              "(default: an embedded local cluster).")
+@click.option("--workers", type=click.IntRange(1, 512), default=None,
+              help="Worker processes of the local cluster (default: one per core).")
+@click.option("--prior", "prior_files", multiple=True, type=click.Path(path_type=Path),
+              help="pose.csv files for the motion prior (repeatable).")
+@click.option("--no-prior", is_flag=True, help="Predict at constant velocity only.")
+@click.option("--redo", is_flag=True, help="Track recordings finished in an earlier run again.")
+def batch(recordings, output, scheduler, workers, prior_files, no_prior, redo):
+    """Track many RECORDINGS on Dask; finished ones are skipped when run again."""
+    from tqdm import tqdm
+
+    from .batch import run_batch
+
+    with tqdm(total=len(recordings), unit="recording", desc="batch", disable=None) as bar:
+        def progress(row):
+            bar.update(1)
+            if row["status"] == "failed":
+                tqdm.write(f"failed: {row['recording']}: {row['message']}", file=sys.stderr)
+
+        rows = run_batch(recordings, output, scheduler=scheduler, workers=workers,
+                         options={"prior": [str(p) for p in prior_files], "no_prior": no_prior},
+                         progress=progress, redo=redo)
+    click.echo(f"{'recording':32s} {'frames':>6s} {'status':>16s} {'residual':>8s} "
+               f"{'seconds':>8s}")
+    for r in rows:
+        res = "" if r["mean_residual_px"] is None else f"{r['mean_residual_px']:.2f}"
+        frames = "" if r["frames"] is None else str(r["frames"])
+        click.echo(f"{str(r['recording'])[-32:]:32s} {frames:>6s} {r['status'][:16]:>16s} "
+                   f"{res:>8s} {r['seconds']:8.1f}")
+    failed = sum(r["status"] == "failed" for r in rows)
+    click.echo(f"{len(rows) - failed} of {len(rows)} recordings done; summary in "
+               f"{output / 'batch_summary.csv'}")
+    if failed:
+        sys.exit(1)
 
 
 @cli.group(cls=_Group)

@@ -25,6 +25,7 @@ OUTPUTS = ("pose.csv", "track.h5") + KINEMATICS_OUTPUTS
 
 def write_track(result: TrackResult, out: str | Path, *, up=(0.0, 0.0, 1.0),
                 options: dict | None = None, overwrite: bool = False,
+                inputs: dict[str, str] | None = None,
                 wing_cutoff_hz: float = 1000.0, body_cutoff_hz: float = 250.0
                 ) -> dict[str, Path]:
     """Write the result files of a track (OUTPUTS) into folder ``out``; return their paths.
@@ -62,6 +63,7 @@ def write_track(result: TrackResult, out: str | Path, *, up=(0.0, 0.0, 1.0),
             f.attrs["flytrack_version"] = __version__
             f.attrs["options"] = json.dumps(options or {}, default=str)
             f.attrs["message"] = result.message
+            f.attrs["inputs_sha256"] = json.dumps(inputs or {})
             f.attrs["state_layout"] = "T(3) Qb(4) Qlw(4) Qrw(4), quaternions x y z w"
     if n:
         state = result.state.copy()
