@@ -1,6 +1,6 @@
 """Batch speed-up on a local Dask cluster: 4 recordings on 1 worker, then on 2.
 
-Run: python benchmarks/batch.py [--frames 90] [--size 512]
+Run: python benchmarks/batch.py [--frames 150] [--size 512]
 
 Each recording is a synthetic voluntary take-off (3 cameras); the same four are tracked
 with 1 and with 2 single-threaded worker processes (the issue asks for >= 1.7 x on 2).
@@ -19,7 +19,7 @@ from flytrack.synth import SynthConfig, synthesize
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--frames", type=int, default=90)
+    ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--size", type=int, default=512)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:

@@ -48,3 +48,33 @@ def test_a_failure_stays_alone_and_a_rerun_resumes(three_recordings, tmp_path):
 def test_output_names_are_distinct(tmp_path):
     assert output_names([tmp_path / "a", tmp_path / "x" / "a", tmp_path / "b"]) == [
         "a", "a-2", "b"]
+
+
+def test_killing_a_batch_leaves_no_truncated_output(three_recordings, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "killed"
+    recs = [str(r) for r in three_recordings[:2]]
+    cmd = [sys.executable, "-m", "flytrack.cli", "batch", *recs, "-o", str(out),
+           "--workers", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        t0 = time.time()
+        while not (out / "take0").is_dir() and time.time() - t0 < 120:
+            time.sleep(0.05)
+        assert (out / "take0").is_dir(), "the first recording did not finish in time"
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    done = [p for p in out.iterdir() if p.is_dir() and not p.name.startswith(".")]
+    for d in done:  # every result folder is whole
+        assert {"pose.csv", "track.h5", "kinematics.csv", "strokes.csv",
+                "summary.json", "kinematics.h5"} <= {p.name for p in d.iterdir()}
+    rows = run_batch(three_recordings[:2], out, workers=1)
+    assert rows[0]["status"] == "done before" and rows[1]["status"] == "ok"
+    assert not list(out.glob(".partial-*")) and not list(out.rglob("*.tmp*"))

@@ -24,6 +24,7 @@ __all__ = ["SUMMARY_COLUMNS", "output_names", "run_batch", "track_one"]
 SUMMARY_COLUMNS = ("recording", "frames", "status", "mean_residual_px", "seconds", "output",
                    "message")
 _PARTIAL = ".partial-"
+_PRIORS: dict = {}
 
 
 def output_names(recordings: list[Path]) -> list[str]:
@@ -58,7 +59,7 @@ def track_one(recording: str, out_dir: str, options: dict) -> dict:
     from .errors import FlytrackError
     from .io import load_recording
     from .prior import MotionDatabase, default_database, read_pose_csv
-    from .track import track_recording
+    from .track import TrackConfig, track_recording
     from .track_output import write_track
 
     _single_threaded()
@@ -69,13 +70,16 @@ def track_one(recording: str, out_dir: str, options: dict) -> dict:
     tmp = out.parent / f"{_PARTIAL}{out.name}-{os.getpid()}"
     try:
         rec = load_recording(recording)
-        if options.get("no_prior"):
-            prior = None
-        elif options.get("prior"):
-            prior = MotionDatabase([read_pose_csv(p) for p in options["prior"]])
-        else:
-            prior = default_database()
-        result = track_recording(rec, prior=prior)
+        key = ("none",) if options.get("no_prior") else tuple(options.get("prior") or ())
+        if key not in _PRIORS:  # built once per worker process, reused by its next tasks
+            if key == ("none",):
+                _PRIORS[key] = None
+            elif key:
+                _PRIORS[key] = MotionDatabase([read_pose_csv(p) for p in key])
+            else:
+                _PRIORS[key] = default_database()
+        # frames are read in the tracking thread: a worker uses one core, the cluster the rest
+        result = track_recording(rec, prior=_PRIORS[key], config=TrackConfig(read_workers=0))
         if tmp.exists():
             shutil.rmtree(tmp)
         write_track(result, tmp, up=rec.up, options={"batch": True, **options},
@@ -136,8 +140,11 @@ def run_batch(recordings, out: str | Path, *, scheduler: str | None = None,
         raise InputError("Expected one or more recordings, got none")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    for left in out.glob(f"{_PARTIAL}*"):  # from a batch that was killed
-        shutil.rmtree(left, ignore_errors=True)
+    for left in [*out.glob(f"{_PARTIAL}*"), *out.glob(".*.tmp*")]:  # of a killed batch
+        if left.is_dir():
+            shutil.rmtree(left, ignore_errors=True)
+        else:
+            left.unlink(missing_ok=True)
     names = output_names(recordings)
     rows: dict[int, dict] = {}
     todo = []
