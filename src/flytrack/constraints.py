@@ -65,26 +65,32 @@ def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 def roll_symmetry(p, model: FlyModel, *, min_projection: float = 0.2,
-                  passes: int = 2) -> np.ndarray:
+                  passes: int = 2, max_roll: float | None = None) -> np.ndarray:
     """Constraint ``w2``: roll the body to wing symmetry and keep the wings in place (A4-A6).
 
     Rolling the body moves the hinges, so the wings re-solved by A6 are a little off the
     symmetry again; ``passes`` repeats the step (each leaves about a quarter of the
     asymmetry). Where a wing lies almost along the body axis (its transverse projection
     shorter than ``min_projection``) the symmetry says nothing and the state is left as is.
+    ``max_roll`` (rad), when given, bounds the roll applied by each pass: a departure from
+    the paper, so that one frame's wrong wing fit cannot turn the body over (the symmetry
+    is then reached over a few frames).
     """
     p = np.asarray(p, dtype=float)
     single = p.ndim == 1
     P = np.atleast_2d(p).copy()
     for _ in range(passes):
-        P = _roll_step(P, model, min_projection)
+        P = _roll_step(P, model, min_projection, max_roll)
     return P[0] if single else P
 
 
-def _roll_step(P: np.ndarray, model: FlyModel, min_projection: float) -> np.ndarray:
+def _roll_step(P: np.ndarray, model: FlyModel, min_projection: float,
+               max_roll: float | None = None) -> np.ndarray:
     aL, aR, strength = _transverse_angles(P)
     rho = _roll_from_angles(aL, aR)
     rho = np.where(strength >= min_projection, rho, 0.0)
+    if max_roll is not None:
+        rho = np.clip(rho, -max_roll, max_roll)
     Rall = rotation_matrices(P[:, 3:].reshape(-1, 3, 4))  # body, left, right: one call
     Rb = Rall[:, 0]
     # A4-A5: rotate about the body's own x axis through T: Rb' = Rb Rx(rho), T unchanged
@@ -108,7 +114,8 @@ def _roll_step(P: np.ndarray, model: FlyModel, min_projection: float) -> np.ndar
     return align_state(normalize_state(out), P)
 
 
-def project(p, model: FlyModel, *, roll: bool = True, passes: int = 2) -> np.ndarray:
+def project(p, model: FlyModel, *, roll: bool = True, passes: int = 2,
+            max_roll: float | None = None) -> np.ndarray:
     """The complete projection ``w = w2(w1(p))`` (``roll=False``: w1 only)."""
     q = normalize_state(p)
-    return roll_symmetry(q, model, passes=passes) if roll else q
+    return roll_symmetry(q, model, passes=passes, max_roll=max_roll) if roll else q

@@ -60,6 +60,7 @@ class FilterConfig:
     tol_px: float = 0.15
     spread: float = float(np.sqrt(3.0))
     roll_constraint: bool = True
+    max_roll_step_deg: float | None = 2.0  # per projection; None: the paper's hard constraint
     min_correspondences: int = 20
 
 
@@ -94,11 +95,16 @@ def _landmark_points(model: FlyModel) -> tuple[np.ndarray, np.ndarray]:
     return group, local
 
 
+def _project(p, model: FlyModel, cfg: FilterConfig):
+    mr = None if cfg.max_roll_step_deg is None else np.deg2rad(cfg.max_roll_step_deg)
+    return project(p, model, roll=cfg.roll_constraint, max_roll=mr)
+
+
 def _sigma_residuals(model: FlyModel, x: np.ndarray, S: np.ndarray, corr: Correspondences,
-                     c: float, roll: bool):
+                     c: float, cfg: FilterConfig):
     n = len(x)
     chi = np.concatenate([x + c * S.T, x - c * S.T])  # (2n, 15): rows are sigma points
-    chi = project(chi, model, roll=roll)
+    chi = _project(chi, model, cfg)
     y = residuals(model, chi, corr).reshape(2 * n, -1)  # (2n, 3M)
     D = (y[:n] - y[n:]).T / (2.0 * c)  # (3M, n)
     return D
@@ -117,10 +123,10 @@ def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
     for continuing an update.
     """
     cfg = cfg or FilterConfig()
-    x_pred = project(x_pred, model, roll=cfg.roll_constraint)
+    x_pred = _project(x_pred, model, cfg)
     S = np.linalg.cholesky(P_pred + 1e-15 * np.eye(len(x_pred)))
     x = x_pred.copy() if x_start is None else align_state(
-        project(x_start, model, roll=cfg.roll_constraint), x_pred)
+        _project(x_start, model, cfg), x_pred)
     A = np.eye(len(x))
     corr = Correspondences.empty()
     hist = []
@@ -138,13 +144,13 @@ def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
         norm = np.linalg.norm(r0, axis=1) / sigma
         w = np.where(norm > cfg.huber_k, cfg.huber_k / np.maximum(norm, 1e-12), 1.0)
         rinv = np.repeat(w / (sigma * sigma), 3)  # diagonal of R^-1, (3M,)
-        D = _sigma_residuals(model, x, S, corr, cfg.spread, cfg.roll_constraint)
+        D = _sigma_residuals(model, x, S, corr, cfg.spread, cfg)
         DtR = D.T * rinv  # (n, 3M)
         A = np.eye(len(x)) + DtR @ D
         delta = scipy.linalg.solve_triangular(S, x_pred - x, lower=True)
         innov = -r0.ravel() - D @ delta  # z - h(x_i) - H (x- - x_i)
         step = scipy.linalg.solve(A, DtR @ innov, assume_a="pos")
-        x_new = project(x_pred + S @ step, model, roll=cfg.roll_constraint)
+        x_new = _project(x_pred + S @ step, model, cfg)
         # converged when no landmark (head, tail, hinges, tips) moves by tol_px pixels
         lm = world_points(model, np.stack([x, x_new]), *_landmark_points(model))
         change = float(np.linalg.norm(lm[1] - lm[0], axis=1).max()

@@ -9,7 +9,12 @@ sublist of every scaled copy (Eq. 8, wing quaternions only, invariant to the bod
 orientation), and the relative motion from the match to its next sample is applied to
 the current state (Eqs. 9-10).
 
-Decisions (DESIGN.md, and departures said here): quaternions are compared up to sign;
+Decisions (DESIGN.md, and departures said here): by default the match compares the
+wings' span directions (hinge -> tip, body frame), not their whole quaternions
+(``match_on="quaternion"`` is the paper's Eq. 8, compared up to sign): the rotation about
+the span is the least observable part of a tracked wing, and an error in it (common at
+flap onset, when the wing turns fast) made every match fail exactly when the prediction
+matters; the predicted relative motion (Eqs. 9-10) is still the whole rotation's;
 the body, whose motion is not stereotyped like the wingbeat, is predicted at constant
 velocity on the manifold by default (``body_from_database=True`` applies the database's
 body motion as Eqs. 9-11 do, expressed in the body frame so that it does not depend on the
@@ -73,7 +78,7 @@ def _resample(seq: np.ndarray, scale: float) -> np.ndarray:
 
 
 class MotionDatabase:
-    """Scaled copies of training pose sequences, matched on wing quaternions (Eq. 8).
+    """Scaled copies of training pose sequences, matched on the wings' motion (Eq. 8).
 
     Parameters
     ----------
@@ -99,11 +104,14 @@ class MotionDatabase:
 
     def __init__(self, sequences: Sequence[np.ndarray], *, scales: Sequence[float] | None = None,
                  m: int = 5, max_cost: float = 0.12, body_from_database: bool = False,
-                 min_motion: float = 0.05):
+                 min_motion: float = 0.05, match_on: str = "span"):
         if m < 2:
             raise InputError(f"Expected a history length m >= 2, got {m}")
+        if match_on not in ("span", "quaternion"):
+            raise InputError(f"Expected match_on 'span' or 'quaternion', got {match_on!r}")
         self.m = m
         self.max_cost = max_cost
+        self.match_on = match_on
         self.body_from_database = body_from_database
         self.full_search_every = 25
         self.min_motion = min_motion
@@ -138,8 +146,7 @@ class MotionDatabase:
         self._seq = np.concatenate(seqs) if seqs else np.zeros((0, 15))
         self._scale = np.concatenate(scale_of) if seqs else np.zeros(0)
         self._valid = np.concatenate(valid) if seqs else np.zeros(0, bool)
-        self._wings = (np.ascontiguousarray(self._seq[:, 7:11]),
-                       np.ascontiguousarray(self._seq[:, 11:15]))
+        self._wings = (self._features(self._seq[:, 7:11]), self._features(self._seq[:, 11:15]))
 
     def __len__(self) -> int:
         return self.n_sequences
@@ -164,6 +171,15 @@ class MotionDatabase:
         self._near = found[1]
         return found
 
+    def _features(self, q: np.ndarray) -> np.ndarray:
+        """What a wing is matched on: its quaternion, or its span direction (y column)."""
+        q = np.ascontiguousarray(q, dtype=float)
+        if self.match_on == "quaternion":
+            return q
+        x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+        return np.ascontiguousarray(np.column_stack(
+            [2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w)]))
+
     def _match_rows(self, h: np.ndarray, rows) -> tuple[float, float, int]:
         wl, wr = self._wings
         valid, scale = self._valid, self._scale
@@ -171,9 +187,14 @@ class MotionDatabase:
             wl, wr, valid, scale = wl[rows], wr[rows], valid[rows], scale[rows]
         d = 0.0
         for wings, qh in ((wl, h[:, 7:11]), (wr, h[:, 11:15])):
-            dots = np.abs(wings @ qh.T)  # (N, m)
-            # chord distance of unit quaternions up to sign: |a - b| = sqrt(2 - 2 |a.b|)
-            d = d + np.sqrt(np.maximum(2.0 - 2.0 * dots, 0.0))
+            dots = wings @ self._features(qh).T  # (N, m)
+            if self.match_on == "quaternion":
+                # chord distance of unit quaternions up to sign: |a - b| = sqrt(2 - 2 |a.b|)
+                d = d + np.sqrt(np.maximum(2.0 - 2.0 * np.abs(dots), 0.0))
+            else:
+                # half the chord distance of unit span vectors: for a small rotation of the
+                # span by a, a / 2, as the quaternions' chord distance would be
+                d = d + 0.5 * np.sqrt(np.maximum(2.0 - 2.0 * dots, 0.0))
         n, m = len(d), self.m
         cost = np.full(n, np.inf)
         acc = np.zeros(n - m + 1)

@@ -24,6 +24,13 @@ from .init import pose_from_landmarks, registration_model, triangulate_init_poin
 from .io import Recording, iter_frames
 from .model import FlyModel, FlyShape
 from .prior import MotionDatabase, constant_velocity
+from .recover import (
+    RecoverConfig,
+    check_wings,
+    other_wing_masks,
+    score_hypotheses,
+    wing_hypotheses,
+)
 from .register import GROUP_INDEX, RegisterConfig, prepare_targets, register
 from .render import render_rings
 from .segment import SegmentConfig, make_segmenters
@@ -51,6 +58,7 @@ class TrackConfig:
     poor_iou: float = 0.6
     max_predicted: int = 10
     read_workers: int = 2
+    recover: RecoverConfig = field(default_factory=RecoverConfig)
 
 
 @dataclass
@@ -167,6 +175,34 @@ def _silhouette_iou(model: FlyModel, x: np.ndarray, cameras, targets) -> np.ndar
     return out
 
 
+def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine, cfg):
+    """The update with each lost wing searched for again (recover.py); and which wings."""
+    rc = cfg.recover
+    check = check_wings(model, upd.x, cams, targets)
+    lost = [s for s, p in check.precision.items() if np.isfinite(p) and p < rc.min_precision]
+    if not lost:
+        return upd, []
+    start = upd.x.copy()
+    for side in lost:
+        hyp = wing_hypotheses(start, side, rc)
+        other = other_wing_masks(model, start, side, cams, targets)
+        score = score_hypotheses(model, hyp, side, cams, targets, check, other)
+        best = None
+        short = replace(cfg.filter, iterations=rc.refine_iterations, full_every=1)
+        for i in np.argsort(-score)[: rc.refine_best]:
+            cand = update(model, x_pred, P_pred, correspond, short, refine, x_start=hyp[i])
+            if best is None or _fit_cost(cand) < _fit_cost(best):
+                best = cand
+        c_new = check_wings(model, best.x, cams, targets).precision[side]
+        # a clear gain of overlap, and edges that fit no worse: else the tracker's fit stays
+        if (c_new >= check.precision[side] + rc.min_gain
+                and _fit_cost(best) <= rc.max_cost_ratio * _fit_cost(upd)):
+            start = best.x.copy()
+    if np.array_equal(start, upd.x):
+        return upd, []
+    return update(model, x_pred, P_pred, correspond, cfg.filter, refine, x_start=start), lost
+
+
 def track_recording(rec: Recording, *, frames: range | None = None,
                     prior: MotionDatabase | None = None, config: TrackConfig | None = None,
                     shape: FlyShape | None = None, initial: np.ndarray | None = None,
@@ -241,6 +277,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 upd = update(model, mean, P_pred, correspond, rest, refine, x_start=start.x)
             else:
                 upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
+            if not first and cfg.recover.enabled and len(upd.corr):
+                upd, _ = _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond,
+                                        refine, cfg)
             t3 = time.perf_counter()
             timing["register+update"] += t3 - t2
             nc = upd.corr.per_camera(n_cam)

@@ -1,0 +1,124 @@
+"""Detecting a lost wing and finding it again (past the paper).
+
+The paper's tracker follows each wing from its prediction; when a prediction is far off (a
+wing accelerating from rest at flap onset, a low frame rate, a reversal the prior did not
+foresee) the fit locks onto the wrong edges and never comes back. Each frame, after the
+update, every wing's silhouette is checked against the appendage pixels (foreground minus
+body) in every view:
+
+- ``precision``: the fraction of the wing's projected pixels that lie on the appendage
+  mask; a wing fitted to nothing has a low one;
+- the appendage pixels that neither wing covers say that a wing is elsewhere.
+
+A wing whose precision falls below ``min_precision`` is searched for: hypotheses over its
+stroke position and rotation about the span (deviation at the stroke plane) are scored by
+their silhouette overlap with the uncovered appendage pixels, all views at once, and the
+best few are refined by short filter updates; the best fit replaces the tracker's when its
+precision is clearly higher and its edge residual no worse (a margin each).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .kinematics import wing_angles, wing_quaternion
+from .model import FlyModel
+from .render import render_rings
+
+__all__ = ["RecoverConfig", "WingCheck", "check_wings", "wing_hypotheses"]
+
+_SLICES = {"left_wing": slice(7, 11), "right_wing": slice(11, 15)}
+
+
+@dataclass(frozen=True)
+class RecoverConfig:
+    """Options of lost-wing detection and search."""
+
+    enabled: bool = True
+    min_precision: float = 0.6
+    min_gain: float = 0.1  # precision a found wing must gain to replace the tracked one
+    max_cost_ratio: float = 1.25  # and its edge residual may be at most this much worse
+    strokes: int = 13  # stroke positions tried, -90 .. 90 deg
+    rotations: tuple = (45.0, 90.0, 135.0)  # rotations about the span tried, deg
+    deviations: tuple = (0.0,)
+    refine_best: int = 2
+    refine_iterations: int = 3
+
+
+@dataclass
+class WingCheck:
+    """Per wing, the mean precision of its silhouettes over the views that see the fly."""
+
+    precision: dict
+    appendage: list  # per camera: bool mask of appendage pixels over the target box, or None
+
+
+def _render(model: FlyModel, x: np.ndarray, part: str, cam, box) -> np.ndarray:
+    X0, Y0, X1, Y1 = box
+    sil = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
+    render_rings(model.world_rings(x, part), cam, sil, box=box,
+                 closed_outline=model.parts[part].closed_outline, antialias=False)
+    return sil > 0
+
+
+def check_wings(model: FlyModel, x: np.ndarray, cameras, targets) -> WingCheck:
+    """How well each wing's silhouette lies on the appendage pixels (see the module)."""
+    prec = {"left_wing": [], "right_wing": []}
+    app = []
+    for cam, t in zip(cameras, targets, strict=True):
+        if t is None:
+            app.append(None)
+            continue
+        body = _render(model, x, "body", cam, t.box) | _render(model, x, "head", cam, t.box)
+        a = (t.fg > 0.5) & ~(t.body > 0.5) & ~body
+        app.append(a)
+        for side in prec:
+            w = _render(model, x, side, cam, t.box) & ~body
+            n = np.count_nonzero(w)
+            if n:
+                prec[side].append(np.count_nonzero(w & a) / n)
+    return WingCheck({s: float(np.mean(v)) if v else float("nan") for s, v in prec.items()},
+                     app)
+
+
+def wing_hypotheses(x: np.ndarray, side: str, cfg: RecoverConfig) -> np.ndarray:
+    """States (H, 15): ``x`` with wing ``side`` at each (stroke, deviation, rotation)."""
+    theta = np.deg2rad(np.linspace(-90.0, 90.0, cfg.strokes + 2)[1:-1])
+    phi = np.deg2rad(np.asarray(cfg.deviations, float))
+    psi = np.deg2rad(np.asarray(cfg.rotations, float))
+    T, F, S = np.meshgrid(theta, phi, psi, indexing="ij")
+    q = wing_quaternion(T.ravel(), F.ravel(), S.ravel(), side)
+    out = np.repeat(x[None], len(q), axis=0)
+    out[:, _SLICES[side]] = q
+    return out
+
+
+def score_hypotheses(model: FlyModel, states: np.ndarray, side: str, cameras, targets,
+                     check: WingCheck, other: np.ndarray) -> np.ndarray:
+    """Overlap score of wing ``side`` at each state with the appendage pixels the other
+    wing leaves uncovered, summed over views (higher is better): IoU per view."""
+    score = np.zeros(len(states))
+    for c, (cam, t) in enumerate(zip(cameras, targets, strict=True)):
+        a = check.appendage[c]
+        if a is None:
+            continue
+        free = a & ~other[c]
+        for i, s in enumerate(states):
+            w = _render(model, s, side, cam, t.box)
+            inter = np.count_nonzero(w & free)
+            union = np.count_nonzero(w | free)
+            score[i] += inter / union if union else 0.0
+    return score
+
+
+def other_wing_masks(model: FlyModel, x: np.ndarray, side: str, cameras, targets) -> list:
+    other = "right_wing" if side == "left_wing" else "left_wing"
+    return [None if t is None else _render(model, x, other, cam, t.box)
+            for cam, t in zip(cameras, targets, strict=True)]
+
+
+def wing_rotation_about_span(x: np.ndarray, side: str) -> float:
+    """The wing's rotation about its span (rad), for reporting."""
+    return float(wing_angles(x[_SLICES[side]], side)[2])
