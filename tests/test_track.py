@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -262,3 +263,71 @@ def test_motion_database_input_checks():
     with pytest.raises(InputError, match="at least 2 states"):
         db.predict(np.zeros((1, 15)))
     assert db.match(np.zeros((5, 15))) is None
+
+
+def test_prior_matches_wings_whose_rotation_about_the_span_is_off():
+    fps = 6000.0
+    t = np.arange(360) / fps
+    db_span = MotionDatabase([_trajectory_at(220.0, 43).poses(t)])
+    db_quat = MotionDatabase([_trajectory_at(220.0, 43).poses(t)], match_on="quaternion")
+    test = _trajectory_at(240.0, 43).poses(t)
+    hist = test[195:200].copy()
+    for s, side in ((slice(7, 11), "left_wing"), (slice(11, 15), "right_wing")):
+        a = wing_angles(hist[:, s], side)  # the tracker got the rotation 40 deg wrong
+        hist[:, s] = wing_quaternion(a[:, 0], a[:, 1], a[:, 2] + np.deg2rad(40), side)
+    assert db_span.match(hist)[0] < db_span.max_cost < db_quat.match(hist)[0]
+    pred, used = db_span.predict(hist)
+    assert used
+    for s, side in ((slice(7, 11), "left_wing"), (slice(11, 15), "right_wing")):
+        st_pred = wing_angles(pred[s], side)[0]
+        st_true = wing_angles(test[200, s], side)[0]
+        st_cv = wing_angles(constant_velocity(hist[-2], hist[-1])[s], side)[0]
+        assert abs(st_pred - st_true) < abs(st_cv - st_true)
+    with pytest.raises(Exception, match="match_on"):
+        MotionDatabase([test], match_on="euler")
+
+
+def test_a_lost_wing_is_detected_and_found_again(clean_recording):
+    from flytrack.track import _recover_wings
+
+    rec = load_recording(clean_recording)
+    truth = read_pose_csv(clean_recording / "truth.csv")
+    model = registration_model(FlyShape())
+    targets = _targets(rec, 8)
+    x_true = truth[8]
+    a = wing_angles(x_true[7:11], "left_wing")
+    x_bad = x_true.copy()  # the left wing 70 deg off in stroke: locked onto nothing
+    x_bad[7:11] = wing_quaternion(a[0] + np.deg2rad(70) * (1 if a[0] < 0 else -1), a[1],
+                                  a[2], "left_wing")
+    P = np.diag(np.r_[np.full(3, 0.01), np.full(4, 0.01), np.full(8, 0.05)] ** 2)
+    cfg = TrackConfig()
+
+    def correspond(x):
+        return register(model, x, rec.cameras, targets, cfg.register)
+
+    upd = update(model, x_bad, P, correspond, replace(cfg.filter, iterations=3))
+    err0 = abs(wing_angles(upd.x[7:11], "left_wing")[0] - a[0])
+    assert np.rad2deg(err0) > 30  # the filter alone does not come back
+    found, lost = _recover_wings(model, upd, x_bad, P, rec.cameras, targets, correspond,
+                                 None, cfg)
+    assert lost == ["left_wing"]
+    err = abs(wing_angles(found.x[7:11], "left_wing")[0] - a[0])
+    assert np.rad2deg(err) < 5
+    # a wing where it should be is left alone
+    good = update(model, x_true, P, correspond, replace(cfg.filter, iterations=2))
+    assert _recover_wings(model, good, x_true, P, rec.cameras, targets, correspond, None,
+                          cfg)[1] == []
+
+
+@given(st.floats(10, 60), st.floats(-40, 40), st.floats(-20, 20))
+def test_bounded_roll_symmetry_moves_the_roll_by_at_most_the_bound(extra, stroke, dev):
+    x = _symmetric_pose(0.0, stroke, dev, 60.0)
+    rolled = x.copy()  # the body rolled, the wings kept in place in the world: asymmetric
+    qb = Rotation.from_quat(x[3:7]) * Rotation.from_rotvec([np.deg2rad(extra), 0, 0])
+    rolled[3:7] = qb.as_quat()
+    bound = np.deg2rad(2.0)
+    out = roll_symmetry(rolled, MODEL, max_roll=bound, passes=1)
+    turn = (Rotation.from_quat(out[3:7]).inv() * Rotation.from_quat(rolled[3:7])).magnitude()
+    assert turn <= bound + 1e-9
+    assert abs(roll_asymmetry(out)) < abs(roll_asymmetry(rolled)) or abs(
+        roll_asymmetry(rolled)) < 1e-9

@@ -151,6 +151,12 @@ class MotionDatabase:
     def __len__(self) -> int:
         return self.n_sequences
 
+    def reset(self) -> None:
+        """Forget the last matched scale (start of a new recording): results of one
+        recording then do not depend on what was tracked before it."""
+        self._near = None
+        self._calls = 0
+
     def match(self, history: np.ndarray) -> tuple[float, float, int] | None:
         """Best match of the last m states (m, 15) over all scaled copies (Eq. 8).
 

@@ -214,6 +214,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     """
     cfg = config or TrackConfig()
     frames = frames if frames is not None else range(rec.first_frame, rec.n_frames)
+    if prior is not None:
+        prior.reset()
     segs = make_segmenters(rec, cfg.segment)
     cams = rec.cameras
     n_cam = len(cams)
