@@ -115,7 +115,10 @@ def _roll_step(P: np.ndarray, model: FlyModel, min_projection: float,
 
 
 def project(p, model: FlyModel, *, roll: bool = True, passes: int = 2,
-            max_roll: float | None = None) -> np.ndarray:
+            max_roll: float | None = None, min_projection: float = 0.2) -> np.ndarray:
     """The complete projection ``w = w2(w1(p))`` (``roll=False``: w1 only)."""
     q = normalize_state(p)
-    return roll_symmetry(q, model, passes=passes, max_roll=max_roll) if roll else q
+    if not roll:
+        return q
+    return roll_symmetry(q, model, passes=passes, max_roll=max_roll,
+                         min_projection=min_projection)

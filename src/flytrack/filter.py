@@ -61,6 +61,10 @@ class FilterConfig:
     spread: float = float(np.sqrt(3.0))
     roll_constraint: bool = True
     max_roll_step_deg: float | None = 2.0  # per projection; None: the paper's hard constraint
+    # the symmetry fixes roll only while both wings stand out of the body's axis (their
+    # span's projection on the transverse plane at least this): a wing error e turns into
+    # a roll error of about e / projection, large near the reversals
+    roll_min_projection: float = 0.7
     min_correspondences: int = 20
 
 
@@ -97,7 +101,8 @@ def _landmark_points(model: FlyModel) -> tuple[np.ndarray, np.ndarray]:
 
 def _project(p, model: FlyModel, cfg: FilterConfig):
     mr = None if cfg.max_roll_step_deg is None else np.deg2rad(cfg.max_roll_step_deg)
-    return project(p, model, roll=cfg.roll_constraint, max_roll=mr)
+    return project(p, model, roll=cfg.roll_constraint, max_roll=mr,
+                   min_projection=cfg.roll_min_projection)
 
 
 def _sigma_residuals(model: FlyModel, x: np.ndarray, S: np.ndarray, corr: Correspondences,
