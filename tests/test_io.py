@@ -148,3 +148,44 @@ def test_atomic_path_leaves_nothing_on_failure(tmp_path):
     with atomic_path(target) as tmp:
         tmp.write_text("new")
     assert target.read_text() == "new"
+
+
+def test_dltdv_xypts_init_points_bottom_left_and_nan(tmp_path):
+    from flytrack.io import load_recording
+    from flytrack.model import LANDMARKS
+    from flytrack.synth import SynthConfig, synthesize
+
+    rec_dir = synthesize(tmp_path / "rec", SynthConfig(frames=2, size=160, fly_px=50.0,
+                                                       seed=61, masks=False))
+    rec = load_recording(rec_dir)
+    H = [c.height for c in rec.cameras]
+    # as DLTdv writes it: one row a frame, pt{i}_cam{j}_X/Y, y up from the bottom-left
+    # corner, 1-based, NaN where a point was not clicked
+    header, row = [], []
+    for i, name in enumerate(LANDMARKS):
+        for j in range(3):
+            u, v = rec.init_points[name][j]
+            if name == "left_tip" and j == 2:
+                u = v = np.nan
+            header += [f"pt{i + 1}_cam{j + 1}_X", f"pt{i + 1}_cam{j + 1}_Y"]
+            row += [u + 1.0, H[j] - v]
+    cells = ["NaN" if not np.isfinite(x) else str(float(x)) for x in row]
+    lines = [",".join(header), ",".join(cells), ",".join(["NaN"] * len(header))]
+    (rec_dir / "clicks_xypts.csv").write_text("\n".join(lines) + "\n")
+    toml = rec_dir / "recording.toml"
+    toml.write_text(toml.read_text().replace('"init_points.csv"', '"clicks_xypts.csv"'))
+    rec2 = load_recording(rec_dir)
+    for name in LANDMARKS:
+        a, b = rec.init_points[name], rec2.init_points[name]
+        if name == "left_tip":
+            assert np.all(np.isnan(b[2])) and np.allclose(a[:2], b[:2])
+        else:
+            assert np.allclose(a, b, atol=1e-9)
+    # wrong point names, and a row with nothing clicked, are clear errors
+    (rec_dir / "clicks_xypts.csv").write_text(
+        "\n".join([",".join(h.lower() for h in header), lines[1]]) + "\n")
+    with pytest.raises(RecordingError, match="missing column 'pt1_cam1_X'"):
+        load_recording(rec_dir)
+    (rec_dir / "clicks_xypts.csv").write_text("\n".join([lines[0], lines[2]]) + "\n")
+    with pytest.raises(RecordingError, match="no clicked point"):
+        load_recording(rec_dir)

@@ -12,6 +12,7 @@ import contextlib
 import csv
 import glob
 import os
+import re
 import shutil
 import tempfile
 import tomllib
@@ -44,6 +45,7 @@ __all__ = [
     "prepare_output_dir",
     "read_image",
     "read_init_points",
+    "read_xypts",
     "write_table",
 ]
 
@@ -266,7 +268,10 @@ def open_frames(spec: str, base: Path, *, context: str) -> FrameSource:
 def read_init_points(path: str | Path, camera_names: Sequence[str], *,
                      heights: Sequence[int] | None = None,
                      pixel_origin: str = "top-left") -> dict[str, np.ndarray]:
-    """Read init_points.csv (``point,camera,u,v``) -> point -> (n_cameras, 2), NaN if absent."""
+    """Read init_points.csv (``point,camera,u,v``) -> point -> (n_cameras, 2), NaN if absent.
+
+    A DLTdv ``*xypts.csv`` is read too (:func:`read_xypts`, its first row).
+    """
     path = Path(path)
     names = list(camera_names)
     out = {p: np.full((len(names), 2), np.nan) for p in LANDMARKS}
@@ -275,6 +280,10 @@ def read_init_points(path: str | Path, camera_names: Sequence[str], *,
             rows = list(csv.reader(fh))
     except OSError as exc:
         raise RecordingError(f"{path}: cannot read init points ({exc.strerror})") from None
+    if rows and rows[0] and re.fullmatch(r"pt\d+_cam\d+_[xy]", rows[0][0].strip(), re.I):
+        if heights is None:
+            raise RecordingError(f"{path}: a DLTdv xypts file needs the image heights")
+        return read_xypts(path, len(names), heights)
     if not rows or [c.strip() for c in rows[0]] != ["point", "camera", "u", "v"]:
         raise RecordingError(
             f"{path}: expected header 'point,camera,u,v', got {','.join(rows[0]) if rows else ''!r}"
@@ -304,6 +313,39 @@ def read_init_points(path: str | Path, camera_names: Sequence[str], *,
             F = pixel_origin_matrix(pixel_origin, heights[i])
             uv = (F @ np.append(uv, 1.0))[:2]
         out[point][i] = uv
+    return out
+
+
+def read_xypts(path: str | Path, n_cameras: int, heights: Sequence[int], *, row: int = 0
+               ) -> dict[str, np.ndarray]:
+    """The six init points from row ``row`` of a DLTdv ``*xypts.csv``.
+
+    Columns ``pt{i}_cam{j}_X``, ``pt{i}_cam{j}_Y`` (points 1-6 in the order head, tail,
+    left_hinge, left_tip, right_hinge, right_tip; cameras in the calibration's order), one
+    row a frame, NaN where a point was not clicked. DLTdv's pixels have their origin at the
+    bottom-left (y up, 1-based): they are converted to flytrack's (DESIGN.md).
+    Returns point -> (n_cameras, 2).
+    """
+    path = Path(path)
+    cols = [f"pt{i + 1}_cam{j + 1}_{a}" for i in range(len(LANDMARKS))
+            for j in range(n_cameras) for a in "XY"]
+    data = read_csv_columns(path, cols, what=f"DLTdv xypts file (6 points x {n_cameras} "
+                            "cameras)")
+    n = len(data[cols[0]])
+    if not 0 <= row < n:
+        raise RecordingError(f"{path}: expected a row for frame {row}, the file has {n} rows")
+    out = {}
+    for i, name in enumerate(LANDMARKS):
+        pts = np.full((n_cameras, 2), np.nan)
+        for j in range(n_cameras):
+            x, y = data[f"pt{i + 1}_cam{j + 1}_X"][row], data[f"pt{i + 1}_cam{j + 1}_Y"][row]
+            if np.isfinite(x) and np.isfinite(y):
+                F = pixel_origin_matrix("bottom-left", heights[j])
+                pts[j] = (F @ np.array([x, y, 1.0]))[:2]
+        out[name] = pts
+    if not any(np.isfinite(v).any() for v in out.values()):
+        raise RecordingError(f"{path}: row {row + 1} has no clicked point (all NaN); expected "
+                             "the six points of the first frame")
     return out
 
 
