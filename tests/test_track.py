@@ -242,14 +242,27 @@ def test_pose_from_degenerate_points_is_refused():
         pose_from_landmarks({**X, "right_tip": X["right_hinge"]})
 
 
-def test_a_recording_without_init_points_says_so(flight_recording, tmp_path):
+def test_a_recording_without_init_points_is_initialized_from_its_images(flight_recording, tmp_path):
     rec_dir = tmp_path / "rec"
     shutil.copytree(flight_recording, rec_dir)
     toml = rec_dir / "recording.toml"
     toml.write_text(toml.read_text().replace('init_points = "init_points.csv"\n', ""))
     rec = load_recording(rec_dir)
-    with pytest.raises(RecordingError, match="has no init_points; expected init_points.csv"):
-        track_recording(rec, frames=range(0, 2))
+    truth = read_pose_csv(rec_dir / "truth.csv")
+    result = track_recording(rec, frames=range(0, 4))  # initialized from the images
+    x = result.state[0]
+    body = (Rotation.from_quat(x[3:7]).inv() * Rotation.from_quat(truth[0, 3:7])).magnitude()
+    assert np.rad2deg(body) < 5
+    for s in (slice(7, 11), slice(11, 15)):
+        err = (Rotation.from_quat(x[s]).inv() * Rotation.from_quat(truth[0, s])).magnitude()
+        assert np.rad2deg(err) < 15
+    assert all(st == "ok" for st in result.status)
+    # an empty first frame: the failure is said, not a silent wrong start
+    for cam in ("cam1", "cam2", "cam3"):
+        bg = rec_dir / f"{cam}_background.png"
+        shutil.copy(bg, rec_dir / cam / "000000.png")
+    with pytest.raises(RecordingError, match="automatic initialization"):
+        track_recording(load_recording(rec_dir), frames=range(0, 2))
 
 
 def test_motion_database_input_checks():

@@ -56,11 +56,15 @@ def cli():
               help="Length of the fly in the images, pixels.")
 @click.option("--scale", "shape_scale", type=click.FloatRange(min=0.1), default=1.0,
               show_default=True, help="Size of the fly relative to the default female.")
+@click.option("--proportions", type=click.FloatRange(0.0, 0.49), default=0.0,
+              show_default=True, help="Random change of the fly's proportions, +- fraction.")
+@click.option("--random-orientation", is_flag=True,
+              help="Start from a body orientation uniform over all rotations.")
 @click.option("--masks/--no-masks", default=True, show_default=True,
               help="Write the truth masks (truth_masks.h5).")
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
 def synth(out, scenario, frames, seed, fps, cameras, size, noise, blur, defocus, fly_px,
-          shape_scale, masks, overwrite):
+          shape_scale, proportions, random_orientation, masks, overwrite):
     """Write a synthetic recording with ground truth into folder OUT."""
     from tqdm import tqdm
 
@@ -68,7 +72,8 @@ def synth(out, scenario, frames, seed, fps, cameras, size, noise, blur, defocus,
 
     cfg = SynthConfig(scenario=scenario, frames=frames, seed=seed, fps=fps, cameras=cameras,
                       size=size, noise=noise, motion_blur=blur, defocus=defocus, fly_px=fly_px,
-                      shape_scale=shape_scale, masks=masks)
+                      shape_scale=shape_scale, proportions=proportions,
+                      orientation="random" if random_orientation else "upright", masks=masks)
     with tqdm(total=frames, unit="frame", desc="synth", disable=None, leave=False) as bar:
         path = synthesize(out, cfg, overwrite=overwrite, progress=bar.update)
     click.echo(f"wrote {frames} frames x {cameras} cameras ({scenario}, seed {seed}) to {path}")
@@ -117,7 +122,8 @@ def _load_prior(prior_files, no_prior):
     return default_database()
 
 
-def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite):
+def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, *,
+               auto_init=False):
     """Track a recording into ``output``; return (result, paths, seconds)."""
     import time
 
@@ -125,7 +131,7 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite):
 
     from .analysis import recording_checksums
     from .io import check_outputs, load_recording, parse_frame_range
-    from .track import track_recording
+    from .track import TrackConfig, track_recording
     from .track_output import OUTPUTS, write_track
 
     rec = load_recording(recording)
@@ -134,10 +140,12 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite):
     prior = _load_prior(prior_files, no_prior)
     t0 = time.perf_counter()
     with tqdm(total=len(frames), unit="frame", desc="track", disable=None, leave=False) as bar:
-        result = track_recording(rec, frames=frames, prior=prior, progress=bar.update)
+        result = track_recording(rec, frames=frames, prior=prior, progress=bar.update,
+                                 config=TrackConfig(auto_init=auto_init))
     seconds = time.perf_counter() - t0
     options = {"frames": f"{frames.start}:{frames.stop}", "prior": [str(p) for p in prior_files]
-               or ("none" if no_prior else "default")}
+               or ("none" if no_prior else "default"),
+               "init": "auto" if auto_init or rec.init_points is None else "init points"}
     paths = write_track(result, output, up=rec.up, options=options, overwrite=overwrite,
                         inputs=recording_checksums(rec.path))
     return result, paths, seconds
@@ -159,11 +167,14 @@ def _status_line(result) -> str:
               help="pose.csv files of tracked flights for the motion prior (repeatable); "
                    "default: the database flytrack ships.")
 @click.option("--no-prior", is_flag=True, help="Predict at constant velocity only.")
+@click.option("--auto-init", is_flag=True,
+              help="Find the first pose from the images even when there are init points "
+                   "(the default without them).")
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
-def track(recording, output, frame_spec, prior_files, no_prior, overwrite):
+def track(recording, output, frame_spec, prior_files, no_prior, auto_init, overwrite):
     """Track the fly's body and wings in RECORDING."""
     result, paths, seconds = _run_track(recording, output, frame_spec, prior_files, no_prior,
-                                        overwrite)
+                                        overwrite, auto_init=auto_init)
     click.echo(f"tracked {result.n} frames in {seconds:.1f} s ({result.n / seconds:.1f} "
                f"frames/s): {_status_line(result)}")
     if result.message:

@@ -9,6 +9,8 @@ orientations against the first frame's silhouettes.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -75,8 +77,9 @@ def pose_from_landmarks(X: dict[str, np.ndarray], shape: FlyShape | None = None,
                         ) -> tuple[np.ndarray, FlyShape]:
     """State (15,) and shape from six world points.
 
-    The shape is scaled to the clicked body length unless ``rescale`` is False; ``psi_*``
-    turn each wing's chord about its span.
+    The shape is scaled to the clicked body length, and its wings to the clicked
+    hinge-to-tip length, unless ``rescale`` is False; ``psi_*`` turn each wing's chord about
+    its span.
     """
     shape = shape or FlyShape()
     head, tail = X["head"], X["tail"]
@@ -85,6 +88,12 @@ def pose_from_landmarks(X: dict[str, np.ndarray], shape: FlyShape | None = None,
         raise RecordingError("init points: head and tail coincide; cannot find the body axis")
     if rescale:
         shape = shape.scaled(length / shape.length)
+        # the wings' own length, from the clicked hinges and tips
+        span = np.mean([np.linalg.norm(X[f"{s}_tip"] - X[f"{s}_hinge"]) for s in ("left",
+                                                                              "right")])
+        k = float(np.clip(span / shape.wing_length, 0.6, 1.6))
+        shape = replace(shape, wing_outline=tuple((x * k, y * k)
+                                                  for x, y in shape.wing_outline))
     x = (head - tail) / length
     lr = X["right_hinge"] - X["left_hinge"]
     y = lr - (lr @ x) * x

@@ -6,8 +6,8 @@ foresee) the fit locks onto the wrong edges and never comes back. Each frame, af
 update, every wing's silhouette is checked against the appendage pixels (foreground minus
 body) in every view:
 
-- ``precision``: the fraction of the wing's projected pixels that lie on the appendage
-  mask; a wing fitted to nothing has a low one;
+- ``precision``: the fraction of the wing's projected pixels off the body that lie on the
+  foreground; a wing fitted to nothing has a low one;
 - the appendage pixels that neither wing covers say that a wing is elsewhere.
 
 A wing whose precision falls below ``min_precision`` is searched for: hypotheses over its
@@ -49,7 +49,7 @@ class RecoverConfig:
 
 @dataclass
 class WingCheck:
-    """Per wing, the mean precision of its silhouettes over the views that see the fly."""
+    """Per wing, the precision of its silhouettes, pooled over the views that see the fly."""
 
     precision: dict
     appendage: list  # per camera: bool mask of appendage pixels over the target box, or None
@@ -72,15 +72,20 @@ def check_wings(model: FlyModel, x: np.ndarray, cameras, targets) -> WingCheck:
             app.append(None)
             continue
         body = _render(model, x, "body", cam, t.box) | _render(model, x, "head", cam, t.box)
-        a = (t.fg > 0.5) & ~(t.body > 0.5) & ~body
-        app.append(a)
+        seg_body = t.body > 0.5
+        fg = t.fg > 0.5
+        app.append(fg & ~seg_body & ~body)
         for side in prec:
-            w = _render(model, x, side, cam, t.box) & ~body
-            n = np.count_nonzero(w)
-            if n:
-                prec[side].append(np.count_nonzero(w & a) / n)
-    return WingCheck({s: float(np.mean(v)) if v else float("nan") for s, v in prec.items()},
-                     app)
+            # the wing's pixels off the body (model's or image's): on the foreground?
+            w = _render(model, x, side, cam, t.box) & ~body & ~seg_body
+            prec[side].append((np.count_nonzero(w & fg), np.count_nonzero(w)))
+    # pooled over the views: a wing seen edge-on (a sliver, where the rendering's half a
+    # pixel of widening is most of it) counts as little as it shows
+    out = {}
+    for side, v in prec.items():
+        hits, n = (sum(a for a, _ in v), sum(b for _, b in v)) if v else (0, 0)
+        out[side] = float(hits / n) if n else float("nan")
+    return WingCheck(out, app)
 
 
 def wing_hypotheses(x: np.ndarray, side: str, cfg: RecoverConfig) -> np.ndarray:

@@ -25,11 +25,12 @@ from __future__ import annotations
 import json
 import math
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from . import __version__
 from .camera import Camera, dlt_from_projection, write_dlt_csv
@@ -72,6 +73,8 @@ class SynthConfig:
     shutter_s: float = 50e-6
     fly_px: float = 90.0
     shape_scale: float = 1.0
+    proportions: float = 0.0  # random changes of the fly's proportions, +- this fraction
+    orientation: str = "upright"  # or "random": the body's start orientation uniform in SO(3)
     masks: bool = True
 
     def __post_init__(self):
@@ -87,6 +90,11 @@ class SynthConfig:
             raise InputError(f"Expected an image size from 32 to 4096 px, got {self.size}")
         if not 0 <= self.noise < 0.5:
             raise InputError(f"Expected noise from 0 to 0.5 (fraction of white), got {self.noise}")
+        if self.orientation not in ("upright", "random"):
+            raise InputError(f"Expected orientation 'upright' or 'random', got "
+                             f"{self.orientation!r}")
+        if not 0 <= self.proportions < 0.5:
+            raise InputError(f"Expected proportions from 0 to 0.5, got {self.proportions}")
         if not self.fly_px > 0 or not self.shape_scale > 0:
             raise InputError(
                 f"Expected positive fly_px and shape_scale, got {self.fly_px}, {self.shape_scale}"
@@ -265,6 +273,28 @@ def make_trajectory(scenario: str, duration: float, rng: np.random.Generator) ->
                                        math.cos(elev) * math.sin(az), math.sin(elev)])).tolist()
     p["start"] = start.tolist()
     return Trajectory(scenario, p)
+
+
+def random_proportions(shape: FlyShape, rng: np.random.Generator, amount: float) -> FlyShape:
+    """The shape with its length, width profile, head and wings each changed at random by up
+    to +-``amount`` (a fraction), the width profile smoothly along the body."""
+    from .shape_fit import reshape
+
+    inner = len(shape.body_radius) - 2
+    a = np.log1p(amount)
+    width = rng.uniform(-a, a) + 0.3 * rng.uniform(-a, a, inner)
+    out = reshape(shape, np.r_[rng.uniform(-a, a), width, rng.uniform(-a, a)])
+    k = float(np.exp(rng.uniform(-a, a)))
+    return replace(out, wing_outline=tuple((x * k, y * k) for x, y in out.wing_outline))
+
+
+def random_start_orientation(traj: Trajectory, rng: np.random.Generator) -> None:
+    """Start the take-off from a body orientation uniform over SO(3) (upside down too)."""
+    p = traj.params
+    yaw, pitch, roll = Rotation.random(random_state=rng).as_euler("ZYX")
+    d_pitch = p["pitch_end"] - p["pitch_start"]
+    p.update(yaw_start=float(yaw), pitch_start=float(pitch), roll_start=float(roll),
+             pitch_end=float(pitch + d_pitch))
 
 
 def stroke_frequency(traj: Trajectory, t) -> np.ndarray:
@@ -457,9 +487,13 @@ def synthesize(out: str | Path, cfg: SynthConfig, *, overwrite: bool = False,
     rng = np.random.default_rng(cfg.seed)
     cv2.setRNGSeed(int(rng.integers(2**31)))  # image noise comes from OpenCV's generator
     shape = FlyShape().scaled(cfg.shape_scale)
+    if cfg.proportions > 0:
+        shape = random_proportions(shape, rng, cfg.proportions)
     model = FlyModel(shape)
     duration = cfg.frames / cfg.fps
     traj = make_trajectory(cfg.scenario, duration, rng)
+    if cfg.orientation == "random":
+        random_start_orientation(traj, rng)
     cams = make_rig(rng, cfg.cameras, cfg.size, fly_px=cfg.fly_px * cfg.shape_scale,
                     fly_length=shape.length, target=np.array(traj.params["start"]) + [0, 0, 2.0])
     start = np.array(traj.params["start"])

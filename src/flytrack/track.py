@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .autoinit import auto_initialize
 from .errors import RecordingError
 from .filter import FilterConfig, process_noise, update
 from .init import pose_from_landmarks, registration_model, triangulate_init_points
@@ -34,6 +35,7 @@ from .recover import (
 from .register import GROUP_INDEX, RegisterConfig, prepare_targets, register
 from .render import render_rings
 from .segment import SegmentConfig, make_segmenters
+from .shape_fit import fit_body_shape
 
 __all__ = ["STATUSES", "TrackConfig", "TrackResult", "track_recording"]
 
@@ -58,6 +60,8 @@ class TrackConfig:
     poor_iou: float = 0.6
     max_predicted: int = 10
     read_workers: int = 2
+    fit_shape: bool = True  # fit the body's width profile and head to the first frame
+    auto_init: bool = False  # initialize from the masks even when there are init points
     recover: RecoverConfig = field(default_factory=RecoverConfig)
 
 
@@ -107,18 +111,21 @@ def _wing_costs(model: FlyModel, x: np.ndarray, cameras, targets, rcfg) -> dict[
 
 def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackConfig
                   ) -> tuple[np.ndarray, FlyShape]:
-    """The first frame's state from the recording's init points, wing rotation resolved.
+    """The first frame's state from the recording's init points, wing rotation resolved;
+    without init points (or with ``cfg.auto_init``) from the masks alone (autoinit.py).
 
     Points give each wing's span but not its rotation about the span. Each of
     ``wing_hypotheses`` rotations is fitted to the first frame (a short filter update from
     the clicked pose) and each wing keeps the rotation whose fit matches its silhouette
     best.
     """
-    if rec.init_points is None:
-        raise RecordingError(
-            f"{rec.path}: has no init_points; expected init_points.csv with the six points "
-            "of the first frame"
-        )
+    if rec.init_points is None or cfg.auto_init:
+        try:
+            found = auto_initialize(rec.cameras, targets, shape, filter_cfg=cfg.filter,
+                                    register_cfg=cfg.register, recover_cfg=cfg.recover)
+        except RecordingError as exc:
+            raise RecordingError(f"{rec.path}: {exc}") from None
+        return found.state, found.shape
     X = triangulate_init_points(rec.cameras, rec.init_points, source=f"{rec.path} init points")
     _, shape = pose_from_landmarks(X, shape)
     model = registration_model(shape)
@@ -138,6 +145,8 @@ def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackCon
                 best[side] = (c, fit)
     x = best["left_wing"][1].copy()
     x[11:15] = best["right_wing"][1][11:15]
+    if cfg.fit_shape:
+        shape = fit_body_shape(shape, x, rec.cameras, targets, fit_length=False).shape
     return x, shape
 
 
