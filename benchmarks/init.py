@@ -71,7 +71,7 @@ def main() -> None:
             # from clicks
             x, shape = initial_state(rec, targets, None, TrackConfig(fit_shape=False))
             iou0 = body_iou(shape, x, rec.cameras, targets)
-            x, shape = initial_state(rec, targets, None, TrackConfig())
+            x, shape = initial_state(rec, targets, None, TrackConfig(fit_shape=True))
             iou1 = body_iou(shape, x, rec.cameras, targets)
             eb = _angle(x[3:7], truth[3:7])
             el = 100 * (shape.length / true_shape.length - 1)

@@ -123,7 +123,7 @@ def _load_prior(prior_files, no_prior):
 
 
 def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, *,
-               auto_init=False):
+               auto_init=False, fit_shape=False):
     """Track a recording into ``output``; return (result, paths, seconds)."""
     import time
 
@@ -141,7 +141,7 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
     t0 = time.perf_counter()
     with tqdm(total=len(frames), unit="frame", desc="track", disable=None, leave=False) as bar:
         result = track_recording(rec, frames=frames, prior=prior, progress=bar.update,
-                                 config=TrackConfig(auto_init=auto_init))
+                                 config=TrackConfig(auto_init=auto_init, fit_shape=fit_shape))
     seconds = time.perf_counter() - t0
     options = {"frames": f"{frames.start}:{frames.stop}", "prior": [str(p) for p in prior_files]
                or ("none" if no_prior else "default"),
@@ -170,11 +170,14 @@ def _status_line(result) -> str:
 @click.option("--auto-init", is_flag=True,
               help="Find the first pose from the images even when there are init points "
                    "(the default without them).")
+@click.option("--fit-shape", is_flag=True,
+              help="Fit the body's width profile and head to the first frame's masks.")
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
-def track(recording, output, frame_spec, prior_files, no_prior, auto_init, overwrite):
+def track(recording, output, frame_spec, prior_files, no_prior, auto_init, fit_shape,
+          overwrite):
     """Track the fly's body and wings in RECORDING."""
     result, paths, seconds = _run_track(recording, output, frame_spec, prior_files, no_prior,
-                                        overwrite, auto_init=auto_init)
+                                        overwrite, auto_init=auto_init, fit_shape=fit_shape)
     click.echo(f"tracked {result.n} frames in {seconds:.1f} s ({result.n / seconds:.1f} "
                f"frames/s): {_status_line(result)}")
     if result.message:

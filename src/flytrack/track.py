@@ -60,7 +60,10 @@ class TrackConfig:
     poor_iou: float = 0.6
     max_predicted: int = 10
     read_workers: int = 2
-    fit_shape: bool = True  # fit the body's width profile and head to the first frame
+    # fit the body's width profile and head to the first frame's masks: it makes the
+    # silhouettes match better (benchmarks/init.py) but the masks' edges sit a little inside
+    # the animal's, and on fast escapes the fitted body tracked worse; off by default
+    fit_shape: bool = False
     auto_init: bool = False  # initialize from the masks even when there are init points
     recover: RecoverConfig = field(default_factory=RecoverConfig)
 
