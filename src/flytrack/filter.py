@@ -63,8 +63,9 @@ class FilterConfig:
     max_roll_step_deg: float | None = 2.0  # per projection; None: the paper's hard constraint
     # the symmetry fixes roll only while both wings stand out of the body's axis (their
     # span's projection on the transverse plane at least this): a wing error e turns into
-    # a roll error of about e / projection, large near the reversals
-    roll_min_projection: float = 0.7
+    # a roll error of about e / projection. 0.7 helped some recordings and hurt escapes;
+    # the bound on each roll step above is what keeps the body from turning over
+    roll_min_projection: float = 0.2
     min_correspondences: int = 20
 
 
