@@ -60,6 +60,9 @@ class FilterConfig:
     tol_px: float = 0.15
     spread: float = float(np.sqrt(3.0))
     roll_constraint: bool = True
+    # whether the wings' edges may move the body's pose (the paper: yes, one joint fit);
+    # False keeps a lost wing from dragging the body with it
+    wings_inform_body: bool = True
     max_roll_step_deg: float | None = 2.0  # per projection; None: the paper's hard constraint
     # the symmetry fixes roll only while both wings stand out of the body's axis (their
     # span's projection on the transverse plane at least this): a wing error e turns into
@@ -151,6 +154,10 @@ def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
         w = np.where(norm > cfg.huber_k, cfg.huber_k / np.maximum(norm, 1e-12), 1.0)
         rinv = np.repeat(w / (sigma * sigma), 3)  # diagonal of R^-1, (3M,)
         D = _sigma_residuals(model, x, S, corr, cfg.spread, cfg)
+        if not cfg.wings_inform_body:
+            # D = H S with S lower triangular: its first 7 columns are the body's
+            # directions; the wing rows' dependence on them is removed
+            D[np.repeat(corr.group != 0, 3), :7] = 0.0
         DtR = D.T * rinv  # (n, 3M)
         A = np.eye(len(x)) + DtR @ D
         delta = scipy.linalg.solve_triangular(S, x_pred - x, lower=True)

@@ -39,7 +39,8 @@ GROUP_INDEX = {g: i for i, g in enumerate(GROUPS)}
 class RegisterConfig:
     """Options of the registration. Lengths in pixels unless said otherwise."""
 
-    search_px: float = 15.0
+    search_px: float = 15.0  # at least; more for a fly that is large in the image:
+    search_fraction: float = 0.12  # of the size of the fly's image (its foreground box)
     step_px: float = 1.0
     on_contour_px: float = 0.9
     max_points_per_group: int = 120
@@ -217,7 +218,8 @@ def _over(mask: np.ndarray, px: np.ndarray) -> np.ndarray:
 
 def _register_group(model: FlyModel, geo: _PoseGeometry, camera: Camera, cam_index: int,
                     group: str, target: np.ndarray, target_box, exclude: np.ndarray | None,
-                    cfg: RegisterConfig, mm_scale: float) -> Correspondences:
+                    cfg: RegisterConfig, mm_scale: float, target_search: float
+                    ) -> Correspondences:
     parts = GROUPS[group]
     gi = GROUP_INDEX[group]
     # model points of the group, in the group's frame (body frame for body + head)
@@ -226,7 +228,8 @@ def _register_group(model: FlyModel, geo: _PoseGeometry, camera: Camera, cam_ind
     if np.any(camera.depth(world) <= 0):
         return Correspondences.empty()
     px = camera.project(world)
-    pad = int(np.ceil(cfg.search_px)) + 3
+    search = target_search
+    pad = int(np.ceil(search)) + 3
     x0 = int(np.floor(px[:, 0].min())) - pad
     y0 = int(np.floor(px[:, 1].min())) - pad
     x1 = int(np.ceil(px[:, 0].max())) + pad + 1
@@ -287,7 +290,7 @@ def _register_group(model: FlyModel, geo: _PoseGeometry, camera: Camera, cam_ind
     nrm = normals[nearest[on]]
     tx0, ty0 = target_box[:2]
     offset = _search_edges(target, (start - [tx0, ty0]).astype(np.float32),
-                           nrm.astype(np.float32), search=cfg.search_px, step=cfg.step_px)
+                           nrm.astype(np.float32), search=search, step=cfg.step_px)
     good = np.isfinite(offset)
     if exclude is not None and good.any():
         good &= ~_over(exclude, start - [tx0, ty0])  # wing points over the body's image
@@ -311,17 +314,27 @@ class _Target:
     fg: np.ndarray
     body_bool: np.ndarray
     box: tuple[int, int, int, int]
+    search: float = 15.0  # search length along the normals in this view, px
 
 
-def prepare_targets(segs: list[Segmentation], *, search_px: float) -> list[_Target | None]:
-    """Float masks (with a margin for the search) of each camera's segmentation."""
+def prepare_targets(segs: list[Segmentation], *, search_px: float,
+                    search_fraction: float = 0.12) -> list[_Target | None]:
+    """Float masks (with a margin for the search) of each camera's segmentation.
+
+    The search length of a view is ``search_px`` or ``search_fraction`` of the fly's image
+    (the larger side of its foreground's box), whichever is longer: a wing's motion
+    between frames, in pixels, grows with the fly's size in the image.
+    """
     out = []
-    pad = int(np.ceil(search_px)) + 4
     for s in segs:
         if s.status in ("no_fly", "bad_frame") or not s.foreground.any():
             out.append(None)
             continue
         x0, y0, x1, y1 = s.box
+        ys, xs = np.nonzero(s.foreground)
+        extent = max(int(xs.max() - xs.min()), int(ys.max() - ys.min())) + 1
+        search = max(float(search_px), search_fraction * extent)
+        pad = int(np.ceil(search)) + 4
         h, w = s.image_shape
         X0, Y0 = max(x0 - pad, 0), max(y0 - pad, 0)
         X1, Y1 = min(x1 + pad, w), min(y1 + pad, h)
@@ -334,7 +347,7 @@ def prepare_targets(segs: list[Segmentation], *, search_px: float) -> list[_Targ
         # between the last pixel in and the first out, whatever the edge's direction)
         fg = cv2.GaussianBlur(fg, (0, 0), 0.8)
         body = cv2.GaussianBlur(body, (0, 0), 0.8)
-        out.append(_Target(body, fg, eroded, (X0, Y0, X1, Y1)))
+        out.append(_Target(body, fg, eroded, (X0, Y0, X1, Y1), search))
     return out
 
 
@@ -363,10 +376,10 @@ def register(model: FlyModel, pose: np.ndarray, cameras: list[Camera], targets,
         for group in groups:
             if group == "body":
                 items.append(_register_group(model, geo, cam, c, group, tgt.body, tgt.box,
-                                             None, cfg, scale))
+                                             None, cfg, scale, tgt.search))
             else:
                 items.append(_register_group(model, geo, cam, c, group, tgt.fg, tgt.box,
-                                             tgt.body_bool, cfg, scale))
+                                             tgt.body_bool, cfg, scale, tgt.search))
     return Correspondences.concatenate(items)
 
 
@@ -396,7 +409,7 @@ def research(model: FlyModel, pose: np.ndarray, cameras: list[Camera], targets,
             nrm = corr.normal_px[sel]
             tx0, ty0 = tgt.box[:2]
             offset = _search_edges(target, (px - [tx0, ty0]).astype(np.float32),
-                                   nrm.astype(np.float32), search=cfg.search_px,
+                                   nrm.astype(np.float32), search=tgt.search,
                                    step=cfg.step_px)
             good = np.isfinite(offset)
             if g != 0:

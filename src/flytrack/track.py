@@ -194,13 +194,17 @@ def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine
     lost = [s for s, p in check.precision.items() if np.isfinite(p) and p < rc.min_precision]
     if not lost:
         return upd, []
+    # a lost wing's edges are another object's: fit again without letting them move the body
+    alone = replace(cfg.filter, wings_inform_body=False)
+    upd = update(model, x_pred, P_pred, correspond, alone, refine)
+    check = check_wings(model, upd.x, cams, targets)
     start = upd.x.copy()
     for side in lost:
         hyp = wing_hypotheses(start, side, rc)
         other = other_wing_masks(model, start, side, cams, targets)
         score = score_hypotheses(model, hyp, side, cams, targets, check, other)
         best = None
-        short = replace(cfg.filter, iterations=rc.refine_iterations, full_every=1)
+        short = replace(alone, iterations=rc.refine_iterations, full_every=1)
         for i in np.argsort(-score)[: rc.refine_best]:
             cand = update(model, x_pred, P_pred, correspond, short, refine, x_start=hyp[i])
             if best is None or _fit_cost(cand) < _fit_cost(best):
@@ -211,8 +215,8 @@ def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine
                 and _fit_cost(best) <= rc.max_cost_ratio * _fit_cost(upd)):
             start = best.x.copy()
     if np.array_equal(start, upd.x):
-        return upd, []
-    return update(model, x_pred, P_pred, correspond, cfg.filter, refine, x_start=start), lost
+        return upd, lost
+    return update(model, x_pred, P_pred, correspond, alone, refine, x_start=start), lost
 
 
 def track_recording(rec: Recording, *, frames: range | None = None,
@@ -247,7 +251,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             t0 = time.perf_counter()
             timing["read wait"] += t0 - t_wait
             sg = [s(img) for s, img in zip(segs, imgs, strict=True)]
-            targets = prepare_targets(sg, search_px=cfg.register.search_px)
+            targets = prepare_targets(sg, search_px=cfg.register.search_px,
+                                      search_fraction=cfg.register.search_fraction)
             t1 = time.perf_counter()
             timing["segment"] += t1 - t0
             prior_used = False
