@@ -1,0 +1,67 @@
+"""Initialization: body shape fitted to the masks, body axis from the views, automatic start."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from flytrack.autoinit import auto_initialize, body_axis
+from flytrack.io import load_recording
+from flytrack.model import FlyShape
+from flytrack.prior import read_pose_csv
+from flytrack.register import prepare_targets
+from flytrack.segment import make_segmenters
+from flytrack.shape_fit import body_iou, fit_body_shape, reshape
+from flytrack.synth import SynthConfig, synthesize
+
+
+def _first_frame(tmp_path, **kw):
+    rec_dir = synthesize(tmp_path / "rec", SynthConfig(frames=1, masks=False, **kw))
+    rec = load_recording(rec_dir)
+    segs = make_segmenters(rec)
+    targets = prepare_targets([s(rec.frames[c][0]) for c, s in enumerate(segs)],
+                              search_px=15.0)
+    truth = read_pose_csv(rec_dir / "truth.csv")[0]
+    shape = FlyShape(**json.loads((rec_dir / "synth.json").read_text())["shape"])
+    return rec, targets, truth, shape
+
+
+def test_reshape_keeps_the_centre_and_scales_the_length():
+    s = FlyShape()
+    r = reshape(s, np.r_[np.log(1.1), np.zeros(len(s.body_radius) - 2), 0.0])
+    extent = lambda sh: sh.head_tip[0] - sh.tail[0]  # noqa: E731
+    assert extent(r) == pytest.approx(1.1 * extent(s), rel=1e-9)
+    mid = lambda sh: 0.5 * (sh.head_tip[0] + sh.tail[0])  # noqa: E731
+    assert mid(r) == pytest.approx(mid(s), abs=1e-12)
+    w = reshape(s, np.r_[0.0, np.full(len(s.body_radius) - 2, np.log(0.8)), 0.0])
+    assert np.allclose(np.asarray(w.body_radius), 0.8 * np.asarray(s.body_radius))
+
+
+def test_a_fly_of_another_size_is_fitted_to_within_3_percent(tmp_path):
+    rec, targets, truth, true_shape = _first_frame(tmp_path, seed=151, shape_scale=1.12,
+                                                   noise=0.004)
+    start = FlyShape()  # the default fly: 12 % too short, and other widths
+    fit = fit_body_shape(start, truth, rec.cameras, targets, fit_length=True)
+    assert abs(fit.shape.length / true_shape.length - 1) < 0.03
+    assert abs(start.length / true_shape.length - 1) > 0.1
+    assert fit.iou_after > fit.iou_before + 0.05
+    assert fit.iou_after == pytest.approx(body_iou(fit.shape, truth, rec.cameras, targets))
+
+
+def test_body_axis_and_automatic_start_on_an_upside_down_fly(tmp_path):
+    rec, targets, truth, true_shape = _first_frame(tmp_path, seed=2, orientation="random",
+                                                   proportions=0.15)
+    centre, axis, length = body_axis(rec.cameras, targets)
+    x_true = Rotation.from_quat(truth[3:7]).apply([1.0, 0.0, 0.0])
+    assert np.degrees(np.arccos(abs(axis @ x_true))) < 4
+    assert np.linalg.norm(centre - truth[:3]) < 0.15
+    assert abs(length / true_shape.length - 1) < 0.15
+    found = auto_initialize(rec.cameras, targets)
+    body = (Rotation.from_quat(found.state[3:7]).inv() * Rotation.from_quat(truth[3:7]))
+    assert np.degrees(body.magnitude()) < 5
+    for s in (slice(7, 11), slice(11, 15)):
+        w = Rotation.from_quat(found.state[s]).inv() * Rotation.from_quat(truth[s])
+        assert np.degrees(w.magnitude()) < 15
