@@ -344,3 +344,15 @@ def test_bounded_roll_symmetry_moves_the_roll_by_at_most_the_bound(extra, stroke
     assert turn <= bound + 1e-9
     assert abs(roll_asymmetry(out)) < abs(roll_asymmetry(rolled)) or abs(
         roll_asymmetry(rolled)) < 1e-9
+
+
+def test_refining_by_search_tracks_like_refining_by_rendering(flight_recording):
+    rec = load_recording(flight_recording)
+    truth = read_pose_csv(flight_recording / "truth.csv")
+    res = track_recording(rec, frames=range(0, 24), prior=default_database(),
+                          config=TrackConfig(refine_by_search=True))
+    for sl, side in ((slice(7, 11), "left_wing"), (slice(11, 15), "right_wing")):
+        est = np.rad2deg(wing_angles(res.state[:, sl], side))
+        tru = np.rad2deg(wing_angles(truth[:24, sl], side))
+        assert np.sqrt(np.mean((est[:, 0] - tru[:, 0]) ** 2)) < 3.0
+    assert all(s == "ok" for s in res.status)

@@ -32,7 +32,7 @@ from .recover import (
     score_hypotheses,
     wing_hypotheses,
 )
-from .register import GROUP_INDEX, RegisterConfig, prepare_targets, register
+from .register import GROUP_INDEX, RegisterConfig, prepare_targets, register, research
 from .render import render_rings
 from .segment import SegmentConfig, make_segmenters
 from .shape_fit import fit_body_shape
@@ -65,6 +65,9 @@ class TrackConfig:
     # the animal's, and on fast escapes the fitted body tracked worse; off by default
     fit_shape: bool = False
     auto_init: bool = False  # initialize from the masks even when there are init points
+    # between full registrations, search the body's edges again from the same model points
+    # instead of re-rendering its occluding contour (15-25 % faster; not yet the default)
+    refine_by_search: bool = False
     recover: RecoverConfig = field(default_factory=RecoverConfig)
 
 
@@ -279,6 +282,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 return register(model, x, cams, targets, cfg.register)
 
             def refine(x, corr, targets=targets, model=model):
+                if cfg.refine_by_search:  # every point searched again, nothing re-rendered
+                    return research(model, x, cams, targets, corr, cfg.register)
                 return register(model, x, cams, targets, cfg.register, reuse_wings=corr)
 
             first = not states
