@@ -66,7 +66,7 @@ class TrackConfig:
     fit_shape: bool = False
     auto_init: bool = False  # initialize from the masks even when there are init points
     # between full registrations, search the body's edges again from the same model points
-    # instead of re-rendering its occluding contour (15-25 % faster; not yet the default)
+    # instead of re-rendering its occluding contour (15-25 % faster; mixed on hard cases)
     refine_by_search: bool = False
     recover: RecoverConfig = field(default_factory=RecoverConfig)
 
