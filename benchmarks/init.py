@@ -32,8 +32,7 @@ from flytrack.errors import RecordingError
 from flytrack.io import load_recording
 from flytrack.model import FlyShape
 from flytrack.prior import read_pose_csv
-from flytrack.register import prepare_targets
-from flytrack.segment import make_segmenters
+from flytrack.register import frame_targets
 from flytrack.shape_fit import body_iou
 from flytrack.synth import SynthConfig, synthesize
 from flytrack.track import TrackConfig, initial_state
@@ -63,9 +62,7 @@ def main() -> None:
                                                                                       1.15)),
                                       masks=False))
             rec = load_recording(d)
-            segs = make_segmenters(rec)
-            targets = prepare_targets([s(rec.frames[c][0]) for c, s in enumerate(segs)],
-                                      search_px=15.0)
+            targets = frame_targets(rec, 0)
             truth = read_pose_csv(d / "truth.csv")[0]
             true_shape = FlyShape(**json.loads((d / "synth.json").read_text())["shape"])
             # from clicks

@@ -1,4 +1,4 @@
-"""Shared test helpers: small cameras, rotation comparison, test data."""
+"""Shared test helpers: small cameras, rotation comparison, test data, the command line."""
 
 from __future__ import annotations
 
@@ -42,3 +42,15 @@ def make_rig3():
         look_at_camera([200.0, 5.0, 0.0], name="cam2", roll=0.1),
         look_at_camera([3.0, 4.0, 200.0], name="cam3"),
     ]
+
+
+def run_cli(args, capsys):
+    """Exit code, stdout and stderr of the command line called with ``args``."""
+    from flytrack.cli import main
+
+    try:
+        code = main(args)
+    except SystemExit as exc:
+        code = exc.code
+    out = capsys.readouterr()
+    return code or 0, out.out, out.err

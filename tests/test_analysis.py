@@ -27,6 +27,8 @@ from flytrack.synth import make_trajectory
 from flytrack.track import TrackResult
 from flytrack.track_output import write_track
 
+from helpers import run_cli
+
 FPS = 6000.0
 
 
@@ -249,17 +251,6 @@ def test_evaluate_against_poses_kinematics_and_dltdv_landmarks(tmp_path):
         evaluate_track(out, tmp_path / "junk.csv")
 
 
-def _cli(args, capsys):
-    from flytrack.cli import main
-
-    try:
-        code = main(args)
-    except SystemExit as exc:
-        code = exc.code
-    out = capsys.readouterr()
-    return code or 0, out.out, out.err
-
-
 def test_cli_kinematics_evaluate_and_plot(tmp_path, capsys):
     from flytrack.evaluate import evaluate_against_truth
 
@@ -276,28 +267,28 @@ def test_cli_kinematics_evaluate_and_plot(tmp_path, capsys):
         est[:, 7:11] = wing_quaternion(*(np.radians([10.0, 2.0, 40.0])), "left_wing")
         flights.append(_fake_track(tmp_path, est if i == 0 else truth, name=f"trk{i}"))
     out = flights[0]
-    code, stdout, err = _cli(["kinematics", str(out), "--overwrite"], capsys)
+    code, stdout, err = run_cli(["kinematics", str(out), "--overwrite"], capsys)
     assert code == 0, err
     assert "strokes, wingbeat" in stdout
-    code, stdout, err = _cli(["evaluate", str(out), "--truth", str(tmp_path / "truth0.csv")],
+    code, stdout, err = run_cli(["evaluate", str(out), "--truth", str(tmp_path / "truth0.csv")],
                              capsys)
     assert code == 0, err
     table = evaluate_against_truth(out, tmp_path / "truth0.csv")
     line = next(x for x in stdout.splitlines() if x.startswith("stroke position"))
     assert float(line.split()[3]) == pytest.approx(table["stroke"], abs=0.006)
     assert table["stroke"] > 5  # the left wing was held still: a large error, reported
-    code, _, err = _cli(["evaluate", str(out), "--truth", str(tmp_path / "truth0.csv")], capsys)
+    code, _, err = run_cli(["evaluate", str(out), "--truth", str(tmp_path / "truth0.csv")], capsys)
     assert code == 2 and "already holds errors.csv" in err and err.count("\n") == 1
-    code, stdout, err = _cli(["plot", str(flights[1])], capsys)
+    code, stdout, err = run_cli(["plot", str(flights[1])], capsys)
     assert code == 0, err
     assert (flights[1] / "flight.png").stat().st_size > 10000
     assert (flights[1] / "flight.pdf").stat().st_size > 10000
-    code, _, err = _cli(["plot", str(flights[1])], capsys)
+    code, _, err = run_cli(["plot", str(flights[1])], capsys)
     assert code == 2 and "already exists" in err
-    code, _, err = _cli(["plot", *map(str, flights), "-o", str(tmp_path / "cmp")], capsys)
+    code, _, err = run_cli(["plot", *map(str, flights), "-o", str(tmp_path / "cmp")], capsys)
     assert code == 0, err
     assert (tmp_path / "cmp.png").exists() and (tmp_path / "cmp.pdf").exists()
-    code, _, err = _cli(["plot", str(tmp_path)], capsys)
+    code, _, err = run_cli(["plot", str(tmp_path)], capsys)
     assert code == 2 and "no kinematics.csv" in err
-    code, _, err = _cli(["plot", str(flights[1]), "--strokes", "a,b", "--overwrite"], capsys)
+    code, _, err = run_cli(["plot", str(flights[1]), "--strokes", "a,b", "--overwrite"], capsys)
     assert code == 2 and "--strokes" in err

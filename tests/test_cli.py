@@ -7,17 +7,7 @@ import sys
 
 import numpy as np
 
-from flytrack.cli import main
-
-
-def run(args, capsys):
-    """Exit code, stdout and stderr of the command line called with ``args``."""
-    try:
-        code = main(args)
-    except SystemExit as exc:
-        code = exc.code
-    out = capsys.readouterr()
-    return code or 0, out.out, out.err
+from helpers import run_cli as run
 
 
 def test_synth_then_info(tmp_path, capsys):

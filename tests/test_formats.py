@@ -18,7 +18,7 @@ from flytrack.errors import CalibrationError, RecordingError
 from flytrack.io import load_recording, open_frames
 from flytrack.sources import MrawFile, VideoFile
 
-from helpers import DATA, make_rig3
+from helpers import DATA, make_rig3, run_cli
 
 PHOTRON = DATA / "photron"
 MCSC = DATA / "flydra_sample_calibration"
@@ -158,16 +158,10 @@ def test_distortion_round_trip_and_bad_coefficients():
 
 
 def test_calib_cli_convert_and_check(tmp_path, capsys):
-    from flytrack.cli import main
     from flytrack.synth import SynthConfig, synthesize
 
     def run(args):
-        try:
-            code = main(args)
-        except SystemExit as exc:
-            code = exc.code
-        out = capsys.readouterr()
-        return code or 0, out.out, out.err
+        return run_cli(args, capsys)
 
     rec = synthesize(tmp_path / "rec", SynthConfig(frames=2, size=128, fly_px=40.0, seed=85,
                                                    masks=False))

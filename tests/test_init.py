@@ -12,8 +12,7 @@ from flytrack.autoinit import auto_initialize, body_axis
 from flytrack.io import load_recording
 from flytrack.model import FlyShape
 from flytrack.prior import read_pose_csv
-from flytrack.register import prepare_targets
-from flytrack.segment import make_segmenters
+from flytrack.register import frame_targets
 from flytrack.shape_fit import body_iou, fit_body_shape, reshape
 from flytrack.synth import SynthConfig, synthesize
 
@@ -21,9 +20,7 @@ from flytrack.synth import SynthConfig, synthesize
 def _first_frame(tmp_path, **kw):
     rec_dir = synthesize(tmp_path / "rec", SynthConfig(frames=1, masks=False, **kw))
     rec = load_recording(rec_dir)
-    segs = make_segmenters(rec)
-    targets = prepare_targets([s(rec.frames[c][0]) for c, s in enumerate(segs)],
-                              search_px=15.0)
+    targets = frame_targets(rec, 0)
     truth = read_pose_csv(rec_dir / "truth.csv")[0]
     shape = FlyShape(**json.loads((rec_dir / "synth.json").read_text())["shape"])
     return rec, targets, truth, shape

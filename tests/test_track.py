@@ -19,8 +19,7 @@ from flytrack.io import load_recording
 from flytrack.kinematics import body_quaternion, wing_angles, wing_quaternion
 from flytrack.model import FlyModel, FlyShape, make_state
 from flytrack.prior import MotionDatabase, constant_velocity, default_database, read_pose_csv
-from flytrack.register import prepare_targets, register, residuals
-from flytrack.segment import make_segmenters
+from flytrack.register import frame_targets, register, residuals
 from flytrack.synth import SynthConfig, make_trajectory, synthesize
 from flytrack.track import TrackConfig, track_recording
 
@@ -44,8 +43,7 @@ def flight_recording(tmp_path_factory):
 
 
 def _targets(rec, k):
-    segs = make_segmenters(rec)
-    return prepare_targets([s(rec.frames[c][k]) for c, s in enumerate(segs)], search_px=10.0)
+    return frame_targets(rec, k, search_px=10.0)
 
 
 def test_registration_at_the_true_pose_has_subpixel_residuals(clean_recording):
@@ -321,8 +319,8 @@ def test_a_lost_wing_is_detected_and_found_again(clean_recording):
     upd = update(model, x_bad, P, correspond, replace(cfg.filter, iterations=3))
     err0 = abs(wing_angles(upd.x[7:11], "left_wing")[0] - a[0])
     assert np.rad2deg(err0) > 30  # the filter alone does not come back
-    found, lost = _recover_wings(model, upd, x_bad, P, rec.cameras, targets, correspond,
-                                 None, cfg)
+    found, lost, _ = _recover_wings(model, upd, x_bad, P, rec.cameras, targets, correspond,
+                                    None, cfg)
     assert lost == ["left_wing"]
     err = abs(wing_angles(found.x[7:11], "left_wing")[0] - a[0])
     assert np.rad2deg(err) < 5

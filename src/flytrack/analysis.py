@@ -39,18 +39,6 @@ class TrackPoses:
     shape: FlyShape
 
 
-def _statuses(path: Path) -> list[str] | None:
-    import csv
-
-    with path.open(newline="") as fh:
-        reader = csv.reader(fh)
-        header = [c.strip() for c in next(reader, [])]
-        if "status" not in header:
-            return None
-        k = header.index("status")
-        return [r[k].strip() if k < len(r) else "" for r in reader]
-
-
 def read_track(out: str | Path, *, fps: float | None = None, up=None) -> TrackPoses:
     """The poses of ``out/pose.csv`` (or a pose.csv file itself), with rate, up and shape.
 
@@ -62,8 +50,8 @@ def read_track(out: str | Path, *, fps: float | None = None, up=None) -> TrackPo
     pose = out / "pose.csv" if out.is_dir() else out
     if not pose.exists():
         raise RecordingError(f"{pose}: no such file; expected the pose.csv of a track")
-    cols = read_csv_columns(pose, POSE_COLUMNS, what="pose file")
-    status = _statuses(pose)
+    cols = read_csv_columns(pose, POSE_COLUMNS, what="pose file", optional_text=("status",))
+    status = cols.get("status")
     h5 = pose.parent / "track.h5"
     shape = FlyShape()
     h5_fps, h5_up = None, None
@@ -208,24 +196,10 @@ def _write_kinematics_h5(out: Path, kin: dict, strokes: list[dict], summary: dic
 
 def read_strokes(path: str | Path) -> list[dict]:
     """The rows of a strokes.csv (STROKE_COLUMNS) as dicts of numbers (and the wing)."""
-    import csv
-
-    path = Path(path)
-    try:
-        with path.open(newline="") as fh:
-            rows = list(csv.DictReader(fh))
-    except OSError as exc:
-        raise RecordingError(f"{path}: cannot read the stroke table ({exc.strerror})") from None
-    out = []
-    for i, r in enumerate(rows):
-        missing = [c for c in STROKE_COLUMNS if c not in r]
-        if missing:
-            raise RecordingError(f"{path}: missing column {missing[0]!r} of a stroke table")
-        try:
-            out.append({c: (r[c] if c == "wing" else float(r[c])) for c in STROKE_COLUMNS})
-        except ValueError:
-            raise RecordingError(f"{path}: line {i + 2}: expected numbers") from None
-    return out
+    numeric = [c for c in STROKE_COLUMNS if c != "wing"]
+    cols = read_csv_columns(path, numeric, what="stroke table", text=("wing",))
+    return [{c: (cols[c][i] if c == "wing" else float(cols[c][i])) for c in STROKE_COLUMNS}
+            for i in range(len(cols["wing"]))]
 
 
 def recording_checksums(recording_toml: str | Path) -> dict[str, str]:

@@ -31,12 +31,13 @@ from .model import FlyModel, FlyShape, make_state
 from .recover import (
     RecoverConfig,
     check_wings,
-    other_wing_masks,
+    mean_iou,
+    part_masks,
     score_hypotheses,
+    silhouette_iou,
     wing_hypotheses,
 )
 from .register import register
-from .render import render_rings
 from .shape_fit import fit_body_shape
 
 __all__ = ["AutoInitConfig", "AutoInitResult", "auto_initialize", "body_axis"]
@@ -139,35 +140,17 @@ def _body_frames(axis: np.ndarray, n_rolls: int) -> np.ndarray:
     return np.array(out)
 
 
-def _body_score(model: FlyModel, state: np.ndarray, cameras, targets) -> float:
-    vals = []
-    for cam, t in zip(cameras, targets, strict=True):
-        if t is None:
-            continue
-        X0, Y0, X1, Y1 = t.box
-        sil = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-        for part in ("body", "head"):
-            render_rings(model.world_rings(state, part), cam, sil, box=t.box, antialias=False)
-        a, b = sil > 0, t.body > 0.5
-        u = np.count_nonzero(a | b)
-        vals.append(np.count_nonzero(a & b) / u if u else 0.0)
-    return float(np.mean(vals)) if vals else 0.0
-
-
-def _full_iou(model: FlyModel, state: np.ndarray, cameras, targets) -> float:
-    vals = []
-    for cam, t in zip(cameras, targets, strict=True):
-        if t is None:
-            continue
-        X0, Y0, X1, Y1 = t.box
-        sil = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-        for part in ("body", "head", "left_wing", "right_wing"):
-            render_rings(model.world_rings(state, part), cam, sil, box=t.box,
-                         closed_outline=model.parts[part].closed_outline, antialias=False)
-        a, b = sil > 0, t.fg > 0.5
-        u = np.count_nonzero(a | b)
-        vals.append(np.count_nonzero(a & b) / u if u else 0.0)
-    return float(np.mean(vals)) if vals else 0.0
+def _place_wings(coarse: FlyModel, x: np.ndarray, cameras, targets, rc: RecoverConfig, *,
+                 keep_current: bool = False) -> np.ndarray:
+    """x with each wing at its best-overlapping hypothesis (the current one among them if
+    ``keep_current``), left wing first, the right then placed against it."""
+    for side in ("left_wing", "right_wing"):
+        check = check_wings(part_masks(coarse, x, cameras, targets), targets)
+        hyp = wing_hypotheses(x, side, rc)
+        if keep_current:
+            hyp = np.concatenate([x[None], hyp])
+        x = hyp[int(np.argmax(score_hypotheses(coarse, hyp, side, cameras, targets, check)))]
+    return x
 
 
 def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
@@ -195,7 +178,9 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
         T = centre - Rb @ (0.5 * (shape.head_tip + shape.tail))
         x = make_state(T, Rotation.from_matrix(Rb).as_quat(), q_wing["left_wing"],
                        q_wing["right_wing"])
-        bodies.append((_body_score(coarse, x, cameras, targets), x))
+        masks = part_masks(coarse, x, cameras, targets, parts=("body", "head"))
+        body_iou = silhouette_iou(masks, targets, parts=("body", "head"), against="body")
+        bodies.append((mean_iou(body_iou), x))
     bodies.sort(key=lambda b: -b[0])
     model = registration_model(shape)
     P0 = np.diag(np.r_[np.full(3, 0.1), np.full(4, 0.1), np.full(8, 0.3)] ** 2)
@@ -203,18 +188,16 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
     def correspond(x):
         return register(model, x, cameras, targets, register_cfg)
 
+    def judge(x):
+        # silhouette overlap, and how well each wing lies on the foreground: one rendering
+        masks = part_masks(model, x, cameras, targets)
+        return mean_iou(silhouette_iou(masks, targets)), check_wings(masks, targets).precision
+
     best = None
     for _, x in bodies[: cfg.keep_bodies]:
-        check = check_wings(coarse, x, cameras, targets)
-        for side in ("left_wing", "right_wing"):
-            hyp = wing_hypotheses(x, side, rc)
-            other = other_wing_masks(coarse, x, side, cameras, targets)
-            score = score_hypotheses(coarse, hyp, side, cameras, targets, check, other)
-            x = hyp[int(np.argmax(score))]
-        fit = update(model, x, P0, correspond, fcfg)
-        # silhouette overlap, and how well both wings lie on the foreground
-        prec = check_wings(coarse, fit.x, cameras, targets).precision
-        score = _full_iou(model, fit.x, cameras, targets) * np.nanmean(list(prec.values()))
+        fit = update(model, _place_wings(coarse, x, cameras, targets, rc), P0, correspond, fcfg)
+        iou, prec = judge(fit.x)
+        score = iou * np.nanmean(list(prec.values()))
         if best is None or score > best[0]:
             best = (score, fit)
     _, fit = best
@@ -222,20 +205,13 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
         shape = fit_body_shape(shape, fit.x, cameras, targets, fit_length=True).shape
         model = registration_model(shape)
         coarse = FlyModel(shape, n_u=16, n_v=12, n_wing=24)
-    # a second look for each wing from the refined body, then a longer fit
-    x = fit.x
-    check = check_wings(coarse, x, cameras, targets)
-    for side in ("left_wing", "right_wing"):
-        hyp = np.concatenate([x[None], wing_hypotheses(x, side, rc)])
-        other = other_wing_masks(coarse, x, side, cameras, targets)
-        score = score_hypotheses(coarse, hyp, side, cameras, targets, check, other)
-        x = hyp[int(np.argmax(score))]
-    # the roll is helped by the wings' symmetry (the paper's constraint, bounded steps)
+    # a second look for each wing from the refined body, then a longer fit; the roll is
+    # helped by the wings' symmetry (the paper's constraint, bounded steps)
+    x = _place_wings(coarse, fit.x, cameras, targets, rc, keep_current=True)
     final = replace(fcfg, iterations=cfg.final_iterations, roll_constraint=True)
     fit = update(model, x, P0, correspond, final)
-    iou = _full_iou(model, fit.x, cameras, targets)
+    iou, prec = judge(fit.x)
     res = fit.residual_px
-    prec = check_wings(coarse, fit.x, cameras, targets).precision
     worst_wing = min(prec.values())
     if not (iou >= cfg.min_iou and np.isfinite(res) and res <= cfg.max_residual_px
             and worst_wing >= cfg.min_wing_precision):

@@ -17,7 +17,6 @@ anipose/OpenCV ``calibration.toml``, and flytrack's own ``calibration.toml``.
 from __future__ import annotations
 
 import re
-import tomllib
 from dataclasses import replace
 from pathlib import Path
 
@@ -30,6 +29,7 @@ from .camera import (
     _write_text_atomic,
     camera_from_projection,
     dlt_from_projection,
+    load_calibration_toml,
     pixel_origin_matrix,
     read_calibration,
     read_calibration_toml,
@@ -57,12 +57,7 @@ def detect_format(path: str | Path) -> str:
     if path.is_dir() or path.name.endswith(".Pmat.cal"):
         return "multicamselfcal"
     if path.suffix.lower() == ".toml":
-        try:
-            doc = tomllib.loads(path.read_text())
-        except OSError as exc:
-            raise CalibrationError(f"{path}: cannot read calibration ({exc.strerror})") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise CalibrationError(f"{path}: not valid TOML ({exc})") from None
+        doc = load_calibration_toml(path)
         if "cameras" in doc:
             return "flytrack"
         if any(re.fullmatch(r"cam_\d+", k) for k in doc):
@@ -128,7 +123,7 @@ def read_multicamselfcal(path: str | Path, *, sizes=None, names=None) -> list[Ca
 def read_anipose_toml(path: str | Path) -> list[Camera]:
     """Cameras of an anipose/aniposelib ``calibration.toml`` (OpenCV model)."""
     path = Path(path)
-    doc = tomllib.loads(path.read_text())
+    doc = load_calibration_toml(path)
     keys = sorted((k for k in doc if re.fullmatch(r"cam_\d+", k)), key=lambda k: int(k[4:]))
     cams = []
     for k in keys:

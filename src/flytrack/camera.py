@@ -24,6 +24,7 @@ __all__ = [
     "camera_from_projection",
     "dlt_from_projection",
     "estimate_projection",
+    "load_calibration_toml",
     "pixel_origin_matrix",
     "point_ray_distance",
     "point_ray_residual",
@@ -499,15 +500,21 @@ def _toml_str(s: str) -> str:
 _TOML_CAMERA_KEYS = {"name", "width", "height", "K", "R", "t"}
 
 
-def read_calibration_toml(path: str | Path) -> list[Camera]:
-    """Read flytrack's ``calibration.toml`` (see :func:`write_calibration_toml`)."""
+def load_calibration_toml(path: str | Path) -> dict:
+    """The parsed TOML of a calibration file; one-line errors for unreadable or bad TOML."""
     path = Path(path)
     try:
-        doc = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except OSError as exc:
         raise CalibrationError(f"{path}: cannot read calibration ({exc.strerror})") from None
     except tomllib.TOMLDecodeError as exc:
         raise CalibrationError(f"{path}: not valid TOML ({exc})") from None
+
+
+def read_calibration_toml(path: str | Path) -> list[Camera]:
+    """Read flytrack's ``calibration.toml`` (see :func:`write_calibration_toml`)."""
+    path = Path(path)
+    doc = load_calibration_toml(path)
     extra = set(doc) - {"cameras"}
     if extra:
         raise CalibrationError(f"{path}: unknown key {sorted(extra)[0]!r}; expected 'cameras'")

@@ -122,11 +122,10 @@ def compare_kinematics(est: dict, truth: dict, body_length: float) -> dict[str, 
 
 
 def _header(path: Path) -> list[str]:
-    try:
-        with path.open() as fh:
-            return [c.strip() for c in fh.readline().split(",")]
-    except OSError as exc:
-        raise RecordingError(f"{path}: cannot read the reference ({exc.strerror})") from None
+    from .io import read_csv_rows
+
+    rows = read_csv_rows(path, what="the reference")
+    return [c.strip() for c in rows[0]] if rows else []
 
 
 def read_reference(path: str | Path, *, fps: float, up=(0.0, 0.0, 1.0)

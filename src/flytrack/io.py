@@ -275,11 +275,7 @@ def read_init_points(path: str | Path, camera_names: Sequence[str], *,
     path = Path(path)
     names = list(camera_names)
     out = {p: np.full((len(names), 2), np.nan) for p in LANDMARKS}
-    try:
-        with path.open(newline="") as fh:
-            rows = list(csv.reader(fh))
-    except OSError as exc:
-        raise RecordingError(f"{path}: cannot read init points ({exc.strerror})") from None
+    rows = read_csv_rows(path, what="init points")
     if rows and rows[0] and re.fullmatch(r"pt\d+_cam\d+_[xy]", rows[0][0].strip(), re.I):
         if heights is None:
             raise RecordingError(f"{path}: a DLTdv xypts file needs the image heights")
@@ -572,25 +568,34 @@ def parse_frame_range(spec: str | None, n_frames: int, *, first: int = 0) -> ran
     return range(a, b)
 
 
-def read_csv_columns(path: str | Path, columns: Sequence[str], *, what: str
-                     ) -> dict[str, np.ndarray]:
-    """Numeric columns of a CSV with a header, as float arrays (empty cells are NaN).
-
-    ``what`` names the kind of file in errors ("pose file", "kinematics").
-    """
+def read_csv_rows(path: str | Path, *, what: str) -> list[list[str]]:
+    """The rows of a CSV file; a one-line error naming the file when it cannot be read."""
     path = Path(path)
     try:
         with path.open(newline="") as fh:
-            rows = list(csv.reader(fh))
+            return list(csv.reader(fh))
     except OSError as exc:
         raise RecordingError(f"{path}: cannot read {what} ({exc.strerror})") from None
+
+
+def read_csv_columns(path: str | Path, columns: Sequence[str], *, what: str,
+                     text: Sequence[str] = (), optional_text: Sequence[str] = ()
+                     ) -> dict[str, np.ndarray]:
+    """Numeric columns of a CSV with a header, as float arrays (empty cells are NaN).
+
+    ``what`` names the kind of file in errors ("pose file", "kinematics"). ``text``
+    columns (required) and ``optional_text`` columns (when present) come back as lists of
+    stripped strings.
+    """
+    path = Path(path)
+    rows = read_csv_rows(path, what=what)
     if not rows:
         raise RecordingError(f"{path}: empty {what}; expected a header and rows")
     header = [c.strip() for c in rows[0]]
-    missing = [c for c in columns if c not in header]
+    missing = [c for c in (*columns, *text) if c not in header]
     if missing:
         raise RecordingError(f"{path}: missing column {missing[0]!r}; a {what} needs the "
-                             f"columns {', '.join(columns)}")
+                             f"columns {', '.join((*columns, *text))}")
     idx = [header.index(c) for c in columns]
     out = np.full((len(rows) - 1, len(columns)), np.nan)
     for i, r in enumerate(rows[1:]):
@@ -599,7 +604,11 @@ def read_csv_columns(path: str | Path, columns: Sequence[str], *, what: str
         except (ValueError, IndexError):
             raise RecordingError(f"{path}: line {i + 2}: expected numbers in the {what} "
                                  "columns") from None
-    return {c: out[:, k] for k, c in enumerate(columns)}
+    result: dict = {c: out[:, k] for k, c in enumerate(columns)}
+    for c in (*text, *(c for c in optional_text if c in header)):
+        j = header.index(c)
+        result[c] = [r[j].strip() if j < len(r) else "" for r in rows[1:]]
+    return result
 
 
 def write_table(path: Path, columns, data: dict | np.ndarray) -> None:

@@ -34,6 +34,7 @@ __all__ = [
     "angle_of_attack",
     "body_angles",
     "body_quaternion",
+    "finite_runs",
     "landmark_kinematics",
     "level_frame",
     "pose_kinematics",
@@ -226,7 +227,7 @@ def wing_span_vectors(theta, phi, side: str,
             - np.sin(phi)[..., None] * z_s)
 
 
-def _finite_runs(ok: np.ndarray) -> list[tuple[int, int]]:
+def finite_runs(ok: np.ndarray) -> list[tuple[int, int]]:
     """(start, stop) of the runs of True in a boolean vector."""
     d = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
     return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
@@ -258,7 +259,7 @@ def smooth_series(x, fps: float, cutoff_hz: float, *, order: int = 4, what: str 
     flat = x.reshape(len(x), -1)
     ok = np.all(np.isfinite(flat), axis=1)
     short = 0
-    for a, b in _finite_runs(ok):
+    for a, b in finite_runs(ok):
         if b - a <= padlen:
             short += 1
             continue
@@ -290,7 +291,7 @@ def _unwrap_runs(a: np.ndarray) -> np.ndarray:
     """``np.unwrap`` along axis 0 within each run of finite rows (NaN rows are gaps)."""
     a = np.array(a, dtype=float, copy=True)
     ok = np.all(np.isfinite(a.reshape(len(a), -1)), axis=1)
-    for i, j in _finite_runs(ok):
+    for i, j in finite_runs(ok):
         a[i:j] = np.unwrap(a[i:j], axis=0)
     return a
 

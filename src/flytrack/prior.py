@@ -32,6 +32,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from .errors import InputError
+from .kinematics import finite_runs
 from .model import align_state, normalize_state
 
 __all__ = ["MotionDatabase", "constant_velocity", "default_database", "read_pose_csv"]
@@ -127,8 +128,7 @@ class MotionDatabase:
                 raise InputError(f"Expected pose sequences of shape (N, 15), got {seq.shape}")
             ok = np.all(np.isfinite(seq), axis=1)
             # split at missing frames: each run of tracked frames is its own sequence
-            edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(int), 0]))
-            for a, b in zip(edges[::2], edges[1::2], strict=True):
+            for a, b in finite_runs(ok):
                 if b - a > m + 1:
                     pieces.append(normalize_state(seq[a:b]))
         seqs, scale_of, valid = [], [], []

@@ -23,12 +23,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kinematics import wing_angles, wing_quaternion
+from .kinematics import wing_quaternion
 from .model import FlyModel
 from .render import render_rings
 
-__all__ = ["RecoverConfig", "WingCheck", "check_wings", "wing_hypotheses"]
+__all__ = ["PARTS", "RecoverConfig", "WingCheck", "check_wings", "mean_iou", "part_masks",
+           "score_hypotheses", "silhouette_iou", "wing_hypotheses"]
 
+PARTS = ("body", "head", "left_wing", "right_wing")
 _SLICES = {"left_wing": slice(7, 11), "right_wing": slice(11, 15)}
 
 
@@ -53,6 +55,7 @@ class WingCheck:
 
     precision: dict
     appendage: list  # per camera: bool mask of appendage pixels over the target box, or None
+    masks: list  # the part masks (:func:`part_masks`) the check was made from
 
 
 def _render(model: FlyModel, x: np.ndarray, part: str, cam, box) -> np.ndarray:
@@ -63,21 +66,50 @@ def _render(model: FlyModel, x: np.ndarray, part: str, cam, box) -> np.ndarray:
     return sil > 0
 
 
-def check_wings(model: FlyModel, x: np.ndarray, cameras, targets) -> WingCheck:
-    """How well each wing's silhouette lies on the appendage pixels (see the module)."""
+def part_masks(model: FlyModel, x: np.ndarray, cameras, targets, parts=PARTS) -> list:
+    """Per view, each model part's silhouette at state x (bool over the target's box), or
+    None where the view has no target. Rendered once, read by every check of a frame."""
+    return [None if t is None else {p: _render(model, x, p, cam, t.box) for p in parts}
+            for cam, t in zip(cameras, targets, strict=True)]
+
+
+def silhouette_iou(masks: list, targets, parts=PARTS, against: str = "fg") -> np.ndarray:
+    """Per view, IoU of the union of ``parts`` and the target's ``fg`` or ``body`` mask;
+    NaN for a view without a target or with nothing in either."""
+    out = np.full(len(masks), np.nan)
+    for c, (m, t) in enumerate(zip(masks, targets, strict=True)):
+        if m is None:
+            continue
+        model = np.logical_or.reduce([m[p] for p in parts])
+        image = getattr(t, against) > 0.5
+        union = np.count_nonzero(model | image)
+        if union:
+            out[c] = np.count_nonzero(model & image) / union
+    return out
+
+
+def mean_iou(ious: np.ndarray) -> float:
+    """The views' mean IoU, 0 when no view has one."""
+    ious = np.asarray(ious, float)
+    return float(np.mean(ious[np.isfinite(ious)])) if np.isfinite(ious).any() else 0.0
+
+
+def check_wings(masks: list, targets) -> WingCheck:
+    """How well each wing's silhouette lies on the foreground (see the module), from the
+    part masks of a state (:func:`part_masks`)."""
     prec = {"left_wing": [], "right_wing": []}
     app = []
-    for cam, t in zip(cameras, targets, strict=True):
-        if t is None:
+    for m, t in zip(masks, targets, strict=True):
+        if m is None:
             app.append(None)
             continue
-        body = _render(model, x, "body", cam, t.box) | _render(model, x, "head", cam, t.box)
+        body = m["body"] | m["head"]
         seg_body = t.body > 0.5
         fg = t.fg > 0.5
         app.append(fg & ~seg_body & ~body)
         for side in prec:
             # the wing's pixels off the body (model's or image's): on the foreground?
-            w = _render(model, x, side, cam, t.box) & ~body & ~seg_body
+            w = m[side] & ~body & ~seg_body
             prec[side].append((np.count_nonzero(w & fg), np.count_nonzero(w)))
     # pooled over the views: a wing seen edge-on (a sliver, where the rendering's half a
     # pixel of widening is most of it) counts as little as it shows
@@ -85,7 +117,7 @@ def check_wings(model: FlyModel, x: np.ndarray, cameras, targets) -> WingCheck:
     for side, v in prec.items():
         hits, n = (sum(a for a, _ in v), sum(b for _, b in v)) if v else (0, 0)
         out[side] = float(hits / n) if n else float("nan")
-    return WingCheck(out, app)
+    return WingCheck(out, app, masks)
 
 
 def wing_hypotheses(x: np.ndarray, side: str, cfg: RecoverConfig) -> np.ndarray:
@@ -101,29 +133,19 @@ def wing_hypotheses(x: np.ndarray, side: str, cfg: RecoverConfig) -> np.ndarray:
 
 
 def score_hypotheses(model: FlyModel, states: np.ndarray, side: str, cameras, targets,
-                     check: WingCheck, other: np.ndarray) -> np.ndarray:
+                     check: WingCheck) -> np.ndarray:
     """Overlap score of wing ``side`` at each state with the appendage pixels the other
-    wing leaves uncovered, summed over views (higher is better): IoU per view."""
+    wing (as in the check's state) leaves uncovered, summed over views: IoU per view."""
+    other = "right_wing" if side == "left_wing" else "left_wing"
     score = np.zeros(len(states))
     for c, (cam, t) in enumerate(zip(cameras, targets, strict=True)):
         a = check.appendage[c]
         if a is None:
             continue
-        free = a & ~other[c]
+        free = a & ~check.masks[c][other]
         for i, s in enumerate(states):
             w = _render(model, s, side, cam, t.box)
             inter = np.count_nonzero(w & free)
             union = np.count_nonzero(w | free)
             score[i] += inter / union if union else 0.0
     return score
-
-
-def other_wing_masks(model: FlyModel, x: np.ndarray, side: str, cameras, targets) -> list:
-    other = "right_wing" if side == "left_wing" else "left_wing"
-    return [None if t is None else _render(model, x, other, cam, t.box)
-            for cam, t in zip(cameras, targets, strict=True)]
-
-
-def wing_rotation_about_span(x: np.ndarray, side: str) -> float:
-    """The wing's rotation about its span (rad), for reporting."""
-    return float(wing_angles(x[_SLICES[side]], side)[2])

@@ -27,7 +27,7 @@ from .model import FlyModel, rotation_matrices
 from .render import render_rings
 from .segment import Segmentation
 
-__all__ = ["GROUPS", "Correspondences", "RegisterConfig", "register", "research",
+__all__ = ["GROUPS", "Correspondences", "RegisterConfig", "frame_targets", "register", "research",
            "residuals"]
 
 #: part groups registered together, and which model parts draw each
@@ -218,7 +218,7 @@ def _over(mask: np.ndarray, px: np.ndarray) -> np.ndarray:
 
 def _register_group(model: FlyModel, geo: _PoseGeometry, camera: Camera, cam_index: int,
                     group: str, target: np.ndarray, target_box, exclude: np.ndarray | None,
-                    cfg: RegisterConfig, mm_scale: float, target_search: float
+                    cfg: RegisterConfig, mm_scale: float, search: float
                     ) -> Correspondences:
     parts = GROUPS[group]
     gi = GROUP_INDEX[group]
@@ -228,7 +228,6 @@ def _register_group(model: FlyModel, geo: _PoseGeometry, camera: Camera, cam_ind
     if np.any(camera.depth(world) <= 0):
         return Correspondences.empty()
     px = camera.project(world)
-    search = target_search
     pad = int(np.ceil(search)) + 3
     x0 = int(np.floor(px[:, 0].min())) - pad
     y0 = int(np.floor(px[:, 1].min())) - pad
@@ -331,8 +330,9 @@ def prepare_targets(segs: list[Segmentation], *, search_px: float,
             out.append(None)
             continue
         x0, y0, x1, y1 = s.box
-        ys, xs = np.nonzero(s.foreground)
-        extent = max(int(xs.max() - xs.min()), int(ys.max() - ys.min())) + 1
+        cols = np.flatnonzero(s.foreground.any(axis=0))
+        rows = np.flatnonzero(s.foreground.any(axis=1))
+        extent = max(cols[-1] - cols[0], rows[-1] - rows[0]) + 1
         search = max(float(search_px), search_fraction * extent)
         pad = int(np.ceil(search)) + 4
         h, w = s.image_shape
@@ -349,6 +349,18 @@ def prepare_targets(segs: list[Segmentation], *, search_px: float,
         body = cv2.GaussianBlur(body, (0, 0), 0.8)
         out.append(_Target(body, fg, eroded, (X0, Y0, X1, Y1), search))
     return out
+
+
+def frame_targets(rec, index: int, *, search_px: float = RegisterConfig.search_px,
+                  search_fraction: float = RegisterConfig.search_fraction
+                  ) -> list[_Target | None]:
+    """Targets of one frame of a recording on its own, segmented by fresh segmenters (the
+    tracker keeps its segmenters from frame to frame instead)."""
+    from .segment import make_segmenters
+
+    segs = make_segmenters(rec)
+    return prepare_targets([s(rec.frames[c][index]) for c, s in enumerate(segs)],
+                           search_px=search_px, search_fraction=search_fraction)
 
 
 def register(model: FlyModel, pose: np.ndarray, cameras: list[Camera], targets,

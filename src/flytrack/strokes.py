@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from .kinematics import wing_span_vectors
+from .kinematics import finite_runs, wing_span_vectors
 
 __all__ = ["STROKE_COLUMNS", "Reversals", "find_reversals", "flight_summary", "stroke_table"]
 
@@ -93,9 +93,7 @@ def find_reversals(stroke_deg, *, min_range_deg: float = 20.0,
     """
     x = np.asarray(stroke_deg, dtype=float)
     idx, kind, val = [], [], []
-    ok = np.isfinite(x)
-    d = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
-    for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True):
+    for a, b in finite_runs(np.isfinite(x)):
         seg = x[a:b]
         if len(seg) < 5:
             continue
@@ -130,18 +128,6 @@ def find_reversals(stroke_deg, *, min_range_deg: float = 20.0,
     return Reversals(np.concatenate(idx), np.concatenate(kind), np.concatenate(val))
 
 
-def _interp(series: np.ndarray, at: float) -> float:
-    """Linear interpolation of a series at a fractional index (NaN outside or in a gap)."""
-    n = len(series)
-    if not 0 <= at <= n - 1:
-        return float("nan")
-    i = min(int(np.floor(at)), n - 2) if n > 1 else 0
-    f = at - i
-    if n == 1:
-        return float(series[0])
-    return float((1 - f) * series[i] + f * series[i + 1])
-
-
 def _wing_strokes(kin: dict, side: str, fps: float) -> list[dict]:
     """Per-stroke rows of one wing (without the left-right columns)."""
     st = np.asarray(kin[f"{side}_stroke_deg"], float)
@@ -149,6 +135,7 @@ def _wing_strokes(kin: dict, side: str, fps: float) -> list[dict]:
     aoa = np.asarray(kin[f"{side}_aoa_deg"], float)
     frame0 = float(kin["frame"][0]) if len(kin["frame"]) else 0.0
     rev = find_reversals(st)
+    samples = np.arange(len(aoa))
     rows = []
     dors = np.flatnonzero(rev.kind == -1)
     for a, b in zip(dors[:-1], dors[1:], strict=True):
@@ -171,8 +158,11 @@ def _wing_strokes(kin: dict, side: str, fps: float) -> list[dict]:
             "deviation_mean_deg": float(np.nanmean(d)) if np.isfinite(d).any() else np.nan,
             "deviation_range_deg": float(np.nanmax(d) - np.nanmin(d))
             if np.isfinite(d).any() else np.nan,
-            "aoa_mid_downstroke_deg": _interp(aoa, 0.5 * (i0 + iv)),
-            "aoa_mid_upstroke_deg": _interp(aoa, 0.5 * (iv + i1)),
+            # NaN outside the series or next to a missing sample
+            "aoa_mid_downstroke_deg": float(np.interp(0.5 * (i0 + iv), samples, aoa,
+                                                      left=np.nan, right=np.nan)),
+            "aoa_mid_upstroke_deg": float(np.interp(0.5 * (iv + i1), samples, aoa,
+                                                    left=np.nan, right=np.nan)),
         })
     return rows
 

@@ -28,12 +28,12 @@ from .prior import MotionDatabase, constant_velocity
 from .recover import (
     RecoverConfig,
     check_wings,
-    other_wing_masks,
+    part_masks,
     score_hypotheses,
+    silhouette_iou,
     wing_hypotheses,
 )
 from .register import GROUP_INDEX, RegisterConfig, prepare_targets, register, research
-from .render import render_rings
 from .segment import SegmentConfig, make_segmenters
 from .shape_fit import fit_body_shape
 
@@ -173,53 +173,37 @@ def _fit_cost(upd) -> float:
     return upd.residual_px if n and np.isfinite(upd.residual_px) else np.inf
 
 
-def _silhouette_iou(model: FlyModel, x: np.ndarray, cameras, targets) -> np.ndarray:
-    out = np.full(len(cameras), np.nan)
-    for c, (cam, t) in enumerate(zip(cameras, targets, strict=True)):
-        if t is None:
-            continue
-        X0, Y0, X1, Y1 = t.box
-        sil = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-        for part in ("body", "head", "left_wing", "right_wing"):
-            render_rings(model.world_rings(x, part), cam, sil, box=t.box,
-                         closed_outline=model.parts[part].closed_outline, antialias=False)
-        m = sil > 0
-        f = t.fg > 0.5
-        union = np.count_nonzero(m | f)
-        out[c] = np.count_nonzero(m & f) / union if union else np.nan
-    return out
-
-
 def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine, cfg):
-    """The update with each lost wing searched for again (recover.py); and which wings."""
+    """The update with each lost wing searched for again (recover.py), which wings were
+    lost, and the part masks of the returned state when they were made (else None)."""
     rc = cfg.recover
-    check = check_wings(model, upd.x, cams, targets)
+    masks = part_masks(model, upd.x, cams, targets)
+    check = check_wings(masks, targets)
     lost = [s for s, p in check.precision.items() if np.isfinite(p) and p < rc.min_precision]
     if not lost:
-        return upd, []
+        return upd, [], masks
     # a lost wing's edges are another object's: fit again without letting them move the body
     alone = replace(cfg.filter, wings_inform_body=False)
     upd = update(model, x_pred, P_pred, correspond, alone, refine)
-    check = check_wings(model, upd.x, cams, targets)
     start = upd.x.copy()
+    short = replace(alone, iterations=rc.refine_iterations, full_every=1)
     for side in lost:
+        check = check_wings(part_masks(model, start, cams, targets), targets)
         hyp = wing_hypotheses(start, side, rc)
-        other = other_wing_masks(model, start, side, cams, targets)
-        score = score_hypotheses(model, hyp, side, cams, targets, check, other)
+        score = score_hypotheses(model, hyp, side, cams, targets, check)
         best = None
-        short = replace(alone, iterations=rc.refine_iterations, full_every=1)
         for i in np.argsort(-score)[: rc.refine_best]:
             cand = update(model, x_pred, P_pred, correspond, short, refine, x_start=hyp[i])
             if best is None or _fit_cost(cand) < _fit_cost(best):
                 best = cand
-        c_new = check_wings(model, best.x, cams, targets).precision[side]
+        c_new = check_wings(part_masks(model, best.x, cams, targets), targets).precision[side]
         # a clear gain of overlap, and edges that fit no worse: else the tracker's fit stays
         if (c_new >= check.precision[side] + rc.min_gain
                 and _fit_cost(best) <= rc.max_cost_ratio * _fit_cost(upd)):
             start = best.x.copy()
     if np.array_equal(start, upd.x):
-        return upd, lost
-    return update(model, x_pred, P_pred, correspond, alone, refine, x_start=start), lost
+        return upd, lost, None
+    return update(model, x_pred, P_pred, correspond, alone, refine, x_start=start), lost, None
 
 
 def track_recording(rec: Recording, *, frames: range | None = None,
@@ -301,9 +285,10 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 upd = update(model, mean, P_pred, correspond, rest, refine, x_start=start.x)
             else:
                 upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
+            masks = None  # the final state's part masks, once rendered
             if not first and cfg.recover.enabled and len(upd.corr):
-                upd, _ = _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond,
-                                        refine, cfg)
+                upd, _, masks = _recover_wings(model, upd, x_pred, P_pred, cams, targets,
+                                               correspond, refine, cfg)
             t3 = time.perf_counter()
             timing["register+update"] += t3 - t2
             nc = upd.corr.per_camera(n_cam)
@@ -316,7 +301,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             else:
                 x, P = upd.x, upd.P
                 run_predicted = 0
-                iou = _silhouette_iou(model, x, cams, targets)
+                if masks is None:
+                    masks = part_masks(model, x, cams, targets)
+                iou = silhouette_iou(masks, targets)
                 rpx = upd.residual_px
                 bad = rpx > cfg.poor_residual_px or np.nanmean(iou) < cfg.poor_iou
                 st = "poor_fit" if bad else "ok"
