@@ -3,7 +3,8 @@
 Run: python benchmarks/speed.py [--frames 300] [--repeats 2]
 
 Tracks a synthetic voluntary take-off (3 cameras, 512 x 512, PNG frames on disk, read
-ahead in threads) and prints frames/s and the time per frame of each stage.
+and segmented ahead in threads) and prints frames/s and the time per frame of each stage:
+those of the tracker's thread add up to the wall time; segmentation runs alongside.
 """
 
 from __future__ import annotations
@@ -40,11 +41,12 @@ def main() -> None:
     dt, r = best
     print(f"track: {r.n} frames, 3 cameras, 512 x 512 PNG: {dt:.1f} s, {r.n / dt:.1f} frames/s "
           f"(best of {args.repeats}); mean iterations {r.iterations.mean():.2f}")
-    print(f"{'stage':22s} {'ms/frame':>9s}")
-    for k, v in r.timing.items():
-        print(f"{k:22s} {1e3 * v / r.n:9.2f}")
-    other = dt - sum(r.timing.values())
-    print(f"{'other':22s} {1e3 * other / r.n:9.2f}")
+    print(f"{'stage (tracker thread)':26s} {'ms/frame':>9s}")
+    main = {k: v for k, v in r.timing.items() if k != "segment"}
+    for k, v in main.items():
+        print(f"{k:26s} {1e3 * v / r.n:9.2f}")
+    print(f"{'other':26s} {1e3 * (dt - sum(main.values())) / r.n:9.2f}")
+    print(f"{'segment (own thread)':26s} {1e3 * r.timing['segment'] / r.n:9.2f}")
 
 
 if __name__ == "__main__":

@@ -37,6 +37,20 @@ def test_reshape_keeps_the_centre_and_scales_the_length():
     assert np.allclose(np.asarray(w.body_radius), 0.8 * np.asarray(s.body_radius))
 
 
+@pytest.mark.parametrize("head", [0.7, 1.3])
+def test_a_larger_or_smaller_head_leaves_the_body_length_alone(head):
+    """Head size grows about the head's tip: a length held (clicked) stays that length."""
+    s = FlyShape()
+    extent = lambda sh: sh.head_tip[0] - sh.tail[0]  # noqa: E731
+    for length in (1.0, 1.1):
+        r = reshape(s, np.r_[np.log(length), np.zeros(len(s.body_radius) - 2), np.log(head)])
+        assert extent(r) == pytest.approx(length * extent(s), rel=1e-9)
+        if length == 1.0:
+            assert r.length == pytest.approx(s.length, rel=1e-12)
+        assert r.head_length == pytest.approx(head * length * s.head_length, rel=1e-9)
+        assert max(r.head_radius) == pytest.approx(head * max(s.head_radius), rel=1e-9)
+
+
 def test_a_fly_of_another_size_is_fitted_to_within_3_percent(tmp_path):
     rec, targets, truth, true_shape = _first_frame(tmp_path, seed=151, shape_scale=1.12,
                                                    noise=0.004)

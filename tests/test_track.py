@@ -354,3 +354,15 @@ def test_refining_by_search_tracks_like_refining_by_rendering(flight_recording):
         tru = np.rad2deg(wing_angles(truth[:24, sl], side))
         assert np.sqrt(np.mean((est[:, 0] - tru[:, 0]) ** 2)) < 3.0
     assert all(s == "ok" for s in res.status)
+
+
+def test_frames_segmented_ahead_in_threads_track_as_frames_segmented_in_turn(flight_recording):
+    """The reader and segmentation threads change nothing but speed: same order, same
+    segmenter history, the same poses to the last bit."""
+    rec = load_recording(flight_recording)
+    a = track_recording(rec, frames=range(0, 10), config=TrackConfig(read_workers=0))
+    b = track_recording(load_recording(flight_recording), frames=range(0, 10),
+                        config=TrackConfig(read_workers=2))
+    assert list(a.frames) == list(b.frames) == list(range(10))
+    np.testing.assert_array_equal(a.state, b.state)
+    assert b.timing["segment"] > 0

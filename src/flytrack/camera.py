@@ -84,6 +84,7 @@ class Camera:
     dist: tuple = ()
     dist_K: np.ndarray | None = None
     _Kinv: np.ndarray = field(init=False, repr=False)
+    _back: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
         K = _as_matrix(self.K, (3, 3), f"camera {self.name!r} K")
@@ -119,6 +120,9 @@ class Camera:
         kinv = np.linalg.solve(K, np.eye(3))
         kinv.setflags(write=False)
         object.__setattr__(self, "_Kinv", kinv)
+        back = R.T @ kinv
+        back.setflags(write=False)
+        object.__setattr__(self, "_back", back)
         dist = tuple(float(v) for v in np.ravel(np.asarray(self.dist, dtype=float)))
         if len(dist) not in (0, 4, 5) or not np.all(np.isfinite(dist)):
             raise CalibrationError(
@@ -172,6 +176,11 @@ class Camera:
 
     # -- derived quantities ------------------------------------------------------------
     @property
+    def back_projection(self) -> np.ndarray:
+        """``R^T K^-1`` (3, 3): an undistorted pixel [u, v, 1] to its ray's world direction."""
+        return self._back
+
+    @property
     def center(self) -> np.ndarray:
         """Camera centre C in world coordinates, ``C = -R^T t``."""
         return -self.R.T @ self.t
@@ -220,7 +229,7 @@ class Camera:
         if self.dist:
             e = self.undistort(e)
         eh = np.concatenate([e, np.ones(e.shape[:-1] + (1,))], axis=-1)
-        d = eh @ (self.R.T @ self._Kinv).T
+        d = eh @ self.back_projection.T
         n = d / np.linalg.norm(d, axis=-1, keepdims=True)
         m = np.cross(self.center, n)
         return n, m

@@ -16,9 +16,9 @@ Both work on one state (15,) or a batch (S, 15) at once (the sigma points).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from .model import FlyModel, align_state, normalize_state, rotation_matrices
+from .kernels import roll_symmetry_step
+from .model import FlyModel, normalize_state, rotation_matrices
 
 __all__ = ["project", "roll_symmetry", "roll_asymmetry"]
 
@@ -53,17 +53,6 @@ def _roll_from_angles(aL, aR):
     return (d + np.pi / 2) % np.pi - np.pi / 2
 
 
-def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Rotations (S, 3, 3) minimising sum |dst - R src|^2 about the origin (no translation)."""
-    H = np.swapaxes(src, 1, 2) @ dst  # sum_p src_p dst_p^T, (S, 3, 3)
-    U, _, Vt = np.linalg.svd(H)
-    V = np.swapaxes(Vt, 1, 2)
-    Ut = np.swapaxes(U, 1, 2)
-    d = np.sign(np.linalg.det(V @ Ut))
-    V[:, :, 2] *= d[:, None]  # V diag(1, 1, d): a proper rotation
-    return V @ Ut
-
-
 def roll_symmetry(p, model: FlyModel, *, min_projection: float = 0.2,
                   passes: int = 2, max_roll: float | None = None) -> np.ndarray:
     """Constraint ``w2``: roll the body to wing symmetry and keep the wings in place (A4-A6).
@@ -78,40 +67,39 @@ def roll_symmetry(p, model: FlyModel, *, min_projection: float = 0.2,
     """
     p = np.asarray(p, dtype=float)
     single = p.ndim == 1
-    P = np.atleast_2d(p).copy()
+    P = normalize_state(np.atleast_2d(p))
     for _ in range(passes):
         P = _roll_step(P, model, min_projection, max_roll)
     return P[0] if single else P
 
 
+def _wing_moments(model: FlyModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per wing (left, right): the hinge T_bw (2, 3), ``C = sum_p X_p X_p^T`` (2, 3, 3) and
+    ``s = sum_p X_p`` (2, 3) of a dozen outline points X_p (wing frame): all A6 needs of
+    the points (cached on the model)."""
+    cached = getattr(model, "_roll_moments", None)
+    if cached is None:
+        hinges, moments, sums = [], [], []
+        for side in ("left_wing", "right_wing"):
+            X = model.parts[side].points[::8]  # a dozen outline points fix a rotation
+            hinges.append(np.asarray(model.hinges[side], float))
+            moments.append(X.T @ X)
+            sums.append(X.sum(axis=0))
+        cached = (np.array(hinges), np.array(moments), np.array(sums))
+        object.__setattr__(model, "_roll_moments", cached)
+    return cached
+
+
 def _roll_step(P: np.ndarray, model: FlyModel, min_projection: float,
                max_roll: float | None = None) -> np.ndarray:
-    aL, aR, strength = _transverse_angles(P)
-    rho = _roll_from_angles(aL, aR)
-    rho = np.where(strength >= min_projection, rho, 0.0)
-    if max_roll is not None:
-        rho = np.clip(rho, -max_roll, max_roll)
-    Rall = rotation_matrices(P[:, 3:].reshape(-1, 3, 4))  # body, left, right: one call
-    Rb = Rall[:, 0]
-    # A4-A5: rotate about the body's own x axis through T: Rb' = Rb Rx(rho), T unchanged
-    Rx = Rotation.from_rotvec(np.outer(rho, [1.0, 0.0, 0.0])).as_matrix()
-    Rb_new = Rb @ Rx
-    out = P.copy()
-    new_R = [Rb_new]
-    # A6: wing joints that keep each wing's points where they were, body fixed
-    for i, (side, _sl) in enumerate((("left_wing", slice(7, 11)), ("right_wing", slice(11, 15))),
-                                   start=1):
-        X = model.parts[side].points[::8]  # a dozen outline points fix a rotation
-        Rw = Rall[:, i]
-        hinge = model.hinges[side]
-        # the wing's points relative to T, in the world: Rb (Rw X + T_bw)
-        world_old = (X @ np.swapaxes(Rw, 1, 2) + hinge) @ np.swapaxes(Rb, 1, 2)
-        # targets in the new body frame, about the hinge: Rb'^T (X* - T) - T_bw
-        target = world_old @ Rb_new - hinge
-        new_R.append(_kabsch(np.broadcast_to(X, target.shape), target))
-    quats = Rotation.from_matrix(np.concatenate(new_R)).as_quat().reshape(3, -1, 4)
-    out[:, 3:7], out[:, 7:11], out[:, 11:15] = quats
-    return align_state(normalize_state(out), P)
+    """One pass of w2 on states (S, 15) with unit quaternions. A4-A5 turn the body by
+    ``qb' = qb qx(rho)``; A6 is solved without the points: in the new body frame a wing
+    point X (wing frame, about its hinge) is wanted at ``Y = A X + t``, ``A = Rx^T Rw``,
+    ``t = Rx^T T_bw - T_bw``, and the best rotation about the hinge (Horn's quaternion)
+    needs only ``sum X Y^T = C A^T + s t^T``. Compiled (flytrack.kernels)."""
+    hinges, moments, sums = _wing_moments(model)
+    return roll_symmetry_step(np.ascontiguousarray(P, dtype=float), hinges, moments, sums,
+                              float(min_projection), -1.0 if max_roll is None else float(max_roll))
 
 
 def project(p, model: FlyModel, *, roll: bool = True, passes: int = 2,

@@ -11,8 +11,9 @@ masks, per camera and part group (body + head, left wing, right wing):
 5. make the Pluecker ray of each edge pixel (Eq. 13).
 
 The residual of a correspondence is ``X x n - m`` (Eq. 14): the vector from the ray to the
-model point, in millimetres. Everything is vectorised over points; the loops are over
-cameras and the three part groups only.
+model point, in millimetres. The per-point work (occluding contour, edge search) is
+compiled (flytrack.kernels) and done for every camera and part in one batch; the Python
+loops are over cameras and the three part groups only.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import cv2
 import numpy as np
 
 from .camera import Camera, point_ray_residual
+from .kernels import gate, occluding_points, pluecker_rays, search_edges
 from .model import FlyModel, rotation_matrices
 from .render import render_rings
 from .segment import Segmentation
@@ -117,59 +119,6 @@ def residuals(model: FlyModel, poses: np.ndarray, corr: Correspondences) -> np.n
     return point_ray_residual(X, corr.n[None], corr.m[None])
 
 
-def _contour_normals(contour: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """Normals of a closed contour from the closed uniform cubic B-spline it defines.
-
-    The contour's pixels, taken every ``spacing`` pixels, are the control polygon of a
-    closed uniform cubic B-spline; it is evaluated (position and tangent) at the parameter
-    of every contour pixel. Returns the contour's pixels (K, 2) and unit normals (K, 2)
-    pointing to the right of the direction of travel (the caller orients them outwards).
-    """
-    pts = contour.astype(float)
-    k = len(pts)
-    step = max(1, int(round(spacing)))
-    ctrl = pts[::step]
-    n = len(ctrl)
-    if n < 4:
-        d = np.roll(pts, -1, axis=0) - np.roll(pts, 1, axis=0)
-    else:
-        t = np.arange(k) / step  # parameter of each contour pixel, in control intervals
-        i = np.floor(t).astype(int)
-        u = (t - i)[:, None]
-        # derivative of the uniform cubic B-spline basis on control points i-1 .. i+2
-        b = np.concatenate([-(1 - u) ** 2 / 2, (3 * u * u - 4 * u) / 2,
-                            (-3 * u * u + 2 * u + 1) / 2, u * u / 2], axis=1)
-        idx = (i[:, None] + np.arange(-1, 3)[None, :]) % n
-        d = np.einsum("kj,kjc->kc", b, ctrl[idx])
-    nrm = np.column_stack([d[:, 1], -d[:, 0]])
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-    return pts, nrm
-
-
-def _search_edges(mask: np.ndarray, start: np.ndarray, normal: np.ndarray, *,
-                  search: float, step: float) -> np.ndarray:
-    """Signed distance along ``normal`` from ``start`` (K, 2) to the nearest edge of ``mask``.
-
-    The edge is where the mask, bilinearly interpolated, crosses 0.5 going from inside to
-    outside along the outward normal. NaN where no such crossing is within ``search``.
-    """
-    s = np.arange(-search, search + step / 2, step, dtype=np.float32)
-    pos = start[:, None, :] + s[None, :, None] * normal[:, None, :]
-    mapx = pos[..., 0].astype(np.float32)
-    mapy = pos[..., 1].astype(np.float32)
-    prof = cv2.remap(mask, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=0.0)
-    a, b = prof[:, :-1], prof[:, 1:]
-    cross = (a >= 0.5) & (b < 0.5)
-    frac = np.where(cross, (a - 0.5) / np.maximum(a - b, 1e-6), 0.0)
-    where = s[:-1][None, :] + frac * step
-    dist = np.where(cross, np.abs(where), np.inf)
-    j = np.argmin(dist, axis=1)
-    out = where[np.arange(len(start)), j]
-    out[~np.isfinite(dist[np.arange(len(start)), j])] = np.nan
-    return out
-
-
 @dataclass
 class _PoseGeometry:
     """A pose's model geometry in the world, computed once for every camera."""
@@ -193,118 +142,174 @@ def _pose_geometry(model: FlyModel, pose: np.ndarray) -> _PoseGeometry:
     return _PoseGeometry(local, world, rings)
 
 
-def _gate(offset: np.ndarray, cfg: RegisterConfig, ok: np.ndarray) -> np.ndarray:
-    """Robust gate: offsets far from the group's median are another object's edges.
+@dataclass
+class _Atlas:
+    """One frame's target masks of every camera tiled side by side, so that the edges of
+    every camera and part are searched in one call.
 
-    Of the candidates ``ok``, True for offsets within ``outlier_mad`` robust sigmas (at
-    least ``min_gate_px``) of the candidates' median.
+    ``image`` (H, W, 2) float32: body and foreground masks (blurred); ``eroded`` (H, W)
+    bool: the eroded body; per camera ``origin`` (x, y) of its tile in the atlas, ``box``
+    (x0, y0) of its tile in its image and ``size`` (w, h). A search reads its own tile
+    only: beyond it the mask is 0, as beyond the camera's own mask.
     """
-    if not ok.any():
-        return ok
-    med = np.median(offset[ok])
-    mad = 1.4826 * np.median(np.abs(offset[ok] - med))
-    with np.errstate(invalid="ignore"):
-        return ok & (np.abs(offset - med) <= max(cfg.min_gate_px, cfg.outlier_mad * mad))
+
+    image: np.ndarray
+    eroded: np.ndarray
+    origin: np.ndarray
+    box: np.ndarray
+    size: np.ndarray
+
+    @staticmethod
+    def build(targets) -> _Atlas:
+        n = len(targets)
+        origin = np.zeros((n, 2))
+        box = np.zeros((n, 2))
+        size = np.zeros((n, 2))
+        x = 0
+        for c, t in enumerate(targets):
+            if t is None:
+                continue
+            h, w = t.fg.shape
+            origin[c] = (x, 0)
+            box[c] = t.box[:2]
+            size[c] = (w, h)
+            x += w + 1
+        H = int(size[:, 1].max()) if n else 1
+        image = np.zeros((H, max(x, 1), 2), np.float32)
+        eroded = np.zeros((H, max(x, 1)), bool)
+        for c, t in enumerate(targets):
+            if t is None:
+                continue
+            (ox, _), (w, h) = origin[c].astype(int), size[c].astype(int)
+            image[:h, ox:ox + w, 0] = t.body
+            image[:h, ox:ox + w, 1] = t.fg
+            eroded[:h, ox:ox + w] = t.body_bool
+        return _Atlas(image, eroded, origin, box, size)
 
 
-def _over(mask: np.ndarray, px: np.ndarray) -> np.ndarray:
-    """True where pixels (K, 2) (box coordinates) fall on a True pixel of ``mask``."""
-    q = np.round(px).astype(int)
-    inb = (q[:, 0] >= 0) & (q[:, 0] < mask.shape[1]) & (q[:, 1] >= 0) & (q[:, 1] < mask.shape[0])
+def _atlas(targets) -> _Atlas:
+    """The atlas of a frame's targets, made once per :class:`FrameTargets`."""
+    found = getattr(targets, "atlas", None)
+    if found is None:
+        found = _Atlas.build(targets)
+        if isinstance(targets, FrameTargets):
+            targets.atlas = found
+    return found
+
+
+def _over_body(atlas: _Atlas, px: np.ndarray, cam: np.ndarray) -> np.ndarray:
+    """True where pixels (K, 2) of camera ``cam`` fall on the eroded body of that view."""
+    q = np.round(px - atlas.box[cam]).astype(int)
+    size = atlas.size[cam].astype(int)
+    inb = np.all((q >= 0) & (q < size), axis=1)
     out = np.zeros(len(q), bool)
-    out[inb] = mask[q[inb, 1], q[inb, 0]]
+    a = q[inb] + atlas.origin[cam[inb]].astype(int)
+    out[inb] = atlas.eroded[a[:, 1], a[:, 0]]
     return out
 
 
-def _register_group(model: FlyModel, geo: _PoseGeometry, camera: Camera, cam_index: int,
-                    group: str, target: np.ndarray, target_box, exclude: np.ndarray | None,
-                    cfg: RegisterConfig, mm_scale: float, search: float
-                    ) -> Correspondences:
-    parts = GROUPS[group]
-    gi = GROUP_INDEX[group]
-    # model points of the group, in the group's frame (body frame for body + head)
+@dataclass
+class _Candidates:
+    """Model points to be matched: part ``group``, ``local`` point in the part's frame,
+    ``world`` point, camera ``cam``, projection ``start`` and outward ``normal`` (pixels)."""
+
+    group: np.ndarray
+    local: np.ndarray
+    world: np.ndarray
+    cam: np.ndarray
+    start: np.ndarray
+    normal: np.ndarray
+
+    @staticmethod
+    def concatenate(items: list) -> _Candidates | None:
+        items = [c for c in items if c is not None and len(c.group)]
+        if not items:
+            return None
+        return _Candidates(*(np.concatenate([getattr(c, f) for c in items])
+                             for f in _Candidates.__dataclass_fields__))
+
+
+def _match(cands: _Candidates | None, cameras: list[Camera], targets,
+           cfg: RegisterConfig) -> Correspondences:
+    """Search the edge of every candidate in its view (body points in the body mask, wing
+    points in the foreground mask), gate per camera and part, and make the rays (Eq. 13):
+    one batch for every camera and part."""
+    if cands is None:
+        return Correspondences.empty()
+    atlas = _atlas(targets)
+    wing = cands.group != GROUP_INDEX["body"]
+    search = np.array([t.search if t is not None else 0.0 for t in targets])[cands.cam]
+    offset = search_edges(atlas.image, atlas.origin[cands.cam].astype(np.int64),
+                          atlas.size[cands.cam].astype(np.int64),
+                          cands.start - atlas.box[cands.cam], cands.normal,
+                          wing.astype(np.int64), search, float(cfg.step_px))
+    good = np.isfinite(offset)
+    if wing.any():
+        good[wing] &= ~_over_body(atlas, cands.start[wing], cands.cam[wing])
+    # the robust gate: offsets far from their camera and part's median are another object's
+    good = gate(offset, cands.cam * len(GROUPS) + cands.group, good,
+                len(targets) * len(GROUPS), float(cfg.min_gate_px), float(cfg.outlier_mad))
+    idx = np.flatnonzero(good)
+    if idx.size == 0:
+        return Correspondences.empty()
+    cam = cands.cam[idx]
+    start, nrm, off = cands.start[idx], cands.normal[idx], offset[idx]
+    edge = start + off[:, None] * nrm
+    ideal = edge.copy()
+    mm = np.empty(len(idx))
+    for c in np.unique(cam):
+        sel = cam == c
+        if cameras[c].dist:
+            ideal[sel] = cameras[c].undistort(edge[sel])
+        mm[sel] = cameras[c].depth(cands.world[idx[sel]]) / cameras[c].K[0, 0]
+    back = np.array([c.back_projection for c in cameras])
+    n, m = pluecker_rays(ideal, cam, back, np.array([c.center for c in cameras]))
+    return Correspondences(group=cands.group[idx], local=cands.local[idx], n=n, m=m,
+                           camera=cam, mm_per_px=mm, offset_px=off, model_px=start,
+                           edge_px=edge, normal_px=nrm)
+
+
+def _rendered_candidates(model: FlyModel, geo: _PoseGeometry, camera: Camera, cam_index: int,
+                         group: str, cfg: RegisterConfig, search: float) -> _Candidates | None:
+    """A part group's model points on its occluding contour in one view, with the
+    contour's outward normals: the group's silhouette rendered, its outer boundary made a
+    closed B-spline, the outermost model point kept per boundary sample."""
     local = geo.local[group]
     world = geo.world[group]
     if np.any(camera.depth(world) <= 0):
-        return Correspondences.empty()
+        return None
     px = camera.project(world)
-    pad = int(np.ceil(search)) + 3
+    pad = 3
     x0 = int(np.floor(px[:, 0].min())) - pad
     y0 = int(np.floor(px[:, 1].min())) - pad
     x1 = int(np.ceil(px[:, 0].max())) + pad + 1
     y1 = int(np.ceil(px[:, 1].max())) + pad + 1
     w, h = x1 - x0, y1 - y0
     if w <= 0 or h <= 0 or w * h > 4 * camera.width * camera.height:
-        return Correspondences.empty()
+        return None
     sil = np.zeros((h, w), np.uint8)
-    for p in parts:
+    for p in GROUPS[group]:
         render_rings(geo.rings[p], camera, sil, box=(x0, y0, x1, y1),
                      closed_outline=model.parts[p].closed_outline, antialias=False)
     contours, _ = cv2.findContours(sil, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     contours = [c[:, 0, :] for c in contours if len(c) >= 4]
     if not contours:
-        return Correspondences.empty()
-    samples, normals = [], []
-    for c in contours:
-        p_, n_ = _contour_normals(c, cfg.spline_spacing_px)
-        samples.append(p_)
-        normals.append(n_)
-    samples = np.vstack(samples)
-    normals = np.vstack(normals)
-    # orient normals outwards: a step along it must leave the silhouette
-    probe = np.round(samples + 2.0 * normals).astype(int)
-    inside = np.zeros(len(probe), bool)
-    ok = (probe[:, 0] >= 0) & (probe[:, 0] < w) & (probe[:, 1] >= 0) & (probe[:, 1] < h)
-    inside[ok] = sil[probe[ok, 1], probe[ok, 0]] > 0
-    normals[inside] *= -1
-    # model points on the boundary: the nearest contour sample of each projected point, by
-    # a distance transform whose labels name the nearest contour pixel
-    rel = px - [x0, y0]
-    line = np.full((h, w), 255, np.uint8)
-    si = np.clip(np.round(samples).astype(int), 0, [w - 1, h - 1])
-    line[si[:, 1], si[:, 0]] = 0
-    _, labels = cv2.distanceTransformWithLabels(line, cv2.DIST_L2, 3,
-                                                labelType=cv2.DIST_LABEL_PIXEL)
-    sample_of_label = np.zeros(labels.max() + 1, int)
-    sample_of_label[labels[si[:, 1], si[:, 0]]] = np.arange(len(si))
-    ri = np.clip(np.round(rel).astype(int), 0, [w - 1, h - 1])
-    nearest = sample_of_label[labels[ri[:, 1], ri[:, 0]]]
-    gap = rel - samples[nearest]
-    dmin = np.linalg.norm(gap, axis=1)
-    outward = np.sum(gap * normals[nearest], axis=1)
-    on = np.flatnonzero(dmin <= cfg.on_contour_px + 0.5)
+        return None
+    # an outer contour's orientation (the sign of its area) says on which side of the
+    # direction of travel its outside lies
+    signs = np.array([1.0 if cv2.contourArea(c, oriented=True) > 0 else -1.0
+                      for c in contours])
+    starts = np.r_[0, np.cumsum([len(c) for c in contours])].astype(np.int64)
+    on, normals = occluding_points(np.vstack(contours).astype(np.int64), starts, signs,
+                                   px - [x0, y0], w, h, max(1, int(round(cfg.spline_spacing_px))),
+                                   float(cfg.on_contour_px))
     if on.size == 0:
-        return Correspondences.empty()
-    # per contour sample, the outermost model point: the occluding contour's generator
-    order = np.lexsort((-outward[on], nearest[on]))
-    on = on[order]
-    first = np.r_[True, np.diff(nearest[on]) != 0]
-    on = on[first]
-    on = on[outward[on] > -cfg.on_contour_px]
-    if on.size == 0:
-        return Correspondences.empty()
+        return None
     if on.size > cfg.max_points_per_group:
-        on = on[np.linspace(0, on.size - 1, cfg.max_points_per_group).round().astype(int)]
-    start = px[on]
-    nrm = normals[nearest[on]]
-    tx0, ty0 = target_box[:2]
-    offset = _search_edges(target, (start - [tx0, ty0]).astype(np.float32),
-                           nrm.astype(np.float32), search=search, step=cfg.step_px)
-    good = np.isfinite(offset)
-    if exclude is not None and good.any():
-        good &= ~_over(exclude, start - [tx0, ty0])  # wing points over the body's image
-    if not good.any():
-        return Correspondences.empty()
-    good = _gate(offset, cfg, good)
-    on, start, nrm, offset = on[good], start[good], nrm[good], offset[good]
-    edge = start + offset[:, None] * nrm
-    n, m = camera.rays(edge)
-    depth = camera.depth(world[on])
-    return Correspondences(
-        group=np.full(len(on), gi), local=local[on], n=n, m=m,
-        camera=np.full(len(on), cam_index), mm_per_px=depth * mm_scale, offset_px=offset,
-        model_px=start, edge_px=edge, normal_px=nrm,
-    )
+        pick = np.linspace(0, on.size - 1, cfg.max_points_per_group).round().astype(int)
+        on, normals = on[pick], normals[pick]
+    return _Candidates(np.full(on.size, GROUP_INDEX[group]), local[on], world[on],
+                       np.full(on.size, cam_index), px[on], normals)
 
 
 @dataclass
@@ -314,6 +319,12 @@ class _Target:
     body_bool: np.ndarray
     box: tuple[int, int, int, int]
     search: float = 15.0  # search length along the normals in this view, px
+
+
+class FrameTargets(list):
+    """The targets of one frame (one per camera, or None) and, once made, their atlas."""
+
+    atlas = None
 
 
 def prepare_targets(segs: list[Segmentation], *, search_px: float,
@@ -348,7 +359,7 @@ def prepare_targets(segs: list[Segmentation], *, search_px: float,
         fg = cv2.GaussianBlur(fg, (0, 0), 0.8)
         body = cv2.GaussianBlur(body, (0, 0), 0.8)
         out.append(_Target(body, fg, eroded, (X0, Y0, X1, Y1), search))
-    return out
+    return FrameTargets(out)
 
 
 def frame_targets(rec, index: int, *, search_px: float = RegisterConfig.search_px,
@@ -369,30 +380,42 @@ def register(model: FlyModel, pose: np.ndarray, cameras: list[Camera], targets,
     """All correspondences of a pose against prepared targets (one per camera, or None).
 
     ``reuse_wings``: earlier correspondences whose wing points are searched again from
-    this pose (:func:`research`) instead of re-rendered. A wing is a planar outline, so its
-    silhouette's points stay its outline's points as it moves; the body's occluding
-    contour slides over its surface as it turns, so the body is always registered anew.
+    this pose (:func:`research`) instead of found anew. The body's occluding contour
+    slides over its surface as it turns, so the body is always found anew.
     """
     cfg = cfg or RegisterConfig()
-    geo = _pose_geometry(model, np.asarray(pose, float))
+    pose = np.asarray(pose, float)
+    geo = _pose_geometry(model, pose)
     items = []
-    groups = list(GROUPS)
-    if reuse_wings is not None and len(reuse_wings):
+    reuse = reuse_wings is not None and len(reuse_wings)
+    if reuse:
         wings = reuse_wings.select(reuse_wings.group != GROUP_INDEX["body"])
-        items.append(research(model, pose, cameras, targets, wings, cfg))
-        groups = ["body"]
+        items.append(_research_candidates(model, pose, cameras, targets, wings))
     for c, (cam, tgt) in enumerate(zip(cameras, targets, strict=True)):
         if tgt is None:
             continue
-        scale = 1.0 / cam.K[0, 0]
-        for group in groups:
-            if group == "body":
-                items.append(_register_group(model, geo, cam, c, group, tgt.body, tgt.box,
-                                             None, cfg, scale, tgt.search))
-            else:
-                items.append(_register_group(model, geo, cam, c, group, tgt.fg, tgt.box,
-                                             tgt.body_bool, cfg, scale, tgt.search))
-    return Correspondences.concatenate(items)
+        items.append(_rendered_candidates(model, geo, cam, c, "body", cfg, tgt.search))
+        if not reuse:
+            for group in ("left_wing", "right_wing"):
+                items.append(_rendered_candidates(model, geo, cam, c, group, cfg, tgt.search))
+    return _match(_Candidates.concatenate(items), cameras, targets, cfg)
+
+
+def _research_candidates(model: FlyModel, pose: np.ndarray, cameras: list[Camera], targets,
+                         corr: Correspondences) -> _Candidates | None:
+    """The points of ``corr`` at ``pose``, projected, with their previous normals."""
+    if not len(corr):
+        return None
+    keep = np.array([targets[c] is not None for c in corr.camera], bool)
+    corr = corr.select(keep)
+    if not len(corr):
+        return None
+    X = world_points(model, pose[None], corr.group, corr.local)[0]
+    px = np.empty((len(corr), 2))
+    for c in np.unique(corr.camera):
+        sel = corr.camera == c
+        px[sel] = cameras[c].project(X[sel])
+    return _Candidates(corr.group, corr.local, X, corr.camera, px, corr.normal_px)
 
 
 def research(model: FlyModel, pose: np.ndarray, cameras: list[Camera], targets,
@@ -404,36 +427,5 @@ def research(model: FlyModel, pose: np.ndarray, cameras: list[Camera], targets,
     the occluding contour's points barely change, so this is what an ICP iteration needs.
     """
     cfg = cfg or RegisterConfig()
-    if not len(corr):
-        return corr
-    X = world_points(model, np.asarray(pose, float)[None], corr.group, corr.local)[0]
-    items = []
-    for c, (cam, tgt) in enumerate(zip(cameras, targets, strict=True)):
-        sel_c = corr.camera == c
-        if tgt is None or not sel_c.any():
-            continue
-        for g in range(len(GROUPS)):
-            sel = np.flatnonzero(sel_c & (corr.group == g))
-            if sel.size == 0:
-                continue
-            target = tgt.body if g == 0 else tgt.fg
-            px = cam.project(X[sel])
-            nrm = corr.normal_px[sel]
-            tx0, ty0 = tgt.box[:2]
-            offset = _search_edges(target, (px - [tx0, ty0]).astype(np.float32),
-                                   nrm.astype(np.float32), search=tgt.search,
-                                   step=cfg.step_px)
-            good = np.isfinite(offset)
-            if g != 0:
-                good &= ~_over(tgt.body_bool, px - [tx0, ty0])
-            good = _gate(offset, cfg, good)
-            if not good.any():
-                continue
-            sel, px, nrm, offset = sel[good], px[good], nrm[good], offset[good]
-            edge = px + offset[:, None] * nrm
-            n, m = cam.rays(edge)
-            items.append(Correspondences(
-                group=corr.group[sel], local=corr.local[sel], n=n, m=m, camera=corr.camera[sel],
-                mm_per_px=cam.depth(X[sel]) / cam.K[0, 0], offset_px=offset, model_px=px,
-                edge_px=edge, normal_px=nrm))
-    return Correspondences.concatenate(items)
+    cands = _research_candidates(model, np.asarray(pose, float), cameras, targets, corr)
+    return _match(cands, cameras, targets, cfg)

@@ -35,7 +35,8 @@ def reshape(shape: FlyShape, params: np.ndarray) -> FlyShape:
 
     ``length`` scales x (along the body) of the centreline, head and hinges about the
     head-tail midpoint; the radius factors multiply the inner radius control values (the
-    end values stay 0); ``head`` scales the head's radius and length.
+    end values stay 0); ``head`` scales the head's radius and length about its tip, so that
+    the body's length (head tip to abdomen tip) is the length factor's alone.
     """
     p = np.asarray(params, float)
     s = float(np.exp(p[0]))
@@ -44,7 +45,8 @@ def reshape(shape: FlyShape, params: np.ndarray) -> FlyShape:
     rad[1:-1] *= np.exp(p[1:1 + inner])
     h = float(np.exp(p[1 + inner]))
     mid = 0.5 * (shape.head_tip[0] + shape.tail[0])
-    head_back = mid + (shape.head_start - mid) * s
+    tip = mid + (shape.head_tip[0] - mid) * s
+    head_back = tip - shape.head_length * s * h
     return replace(
         shape,
         centerline=tuple((mid + (x - mid) * s, z) for x, z in shape.centerline),

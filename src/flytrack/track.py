@@ -14,6 +14,8 @@ Frames are decoded ahead in threads while the tracker works. Every frame gets a 
 from __future__ import annotations
 
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -53,6 +55,7 @@ class TrackConfig:
     init_iterations: int = 15
     hypothesis_deg: float = 4.0
     hypothesis_iterations: int = 2
+    hypothesis_continue: bool = False
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
@@ -153,6 +156,10 @@ def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackCon
     x[11:15] = best["right_wing"][1][11:15]
     if cfg.fit_shape:
         shape = fit_body_shape(shape, x, rec.cameras, targets, fit_length=False).shape
+        # the pose again, with the animal's shape (the paper refines after fitting, too)
+        fitted = registration_model(shape)
+        x = update(fitted, x, P0, lambda z: register(fitted, z, rec.cameras, targets,
+                                                     cfg.register), quick).x
     return x, shape
 
 
@@ -206,6 +213,43 @@ def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine
     return update(model, x_pred, P_pred, correspond, alone, refine, x_start=start), lost, None
 
 
+def _targets_ahead(rec: Recording, frames, segs, cfg: TrackConfig, timing: dict):
+    """``(k, targets)`` of each frame: decoded by the reader threads, then segmented in
+    order (a segmenter keeps a history) by one more thread, up to ``ahead`` frames ahead of
+    the tracker. ``timing["segment"]`` adds up that thread's time."""
+    rc = cfg.register
+
+    def segment(imgs):
+        t = time.perf_counter()
+        sg = [s(img) for s, img in zip(segs, imgs, strict=True)]
+        out = prepare_targets(sg, search_px=rc.search_px, search_fraction=rc.search_fraction)
+        timing["segment"] += time.perf_counter() - t
+        return out
+
+    frames_in = iter_frames(rec, frames, workers=cfg.read_workers)
+    if cfg.read_workers <= 0:
+        for k, imgs in frames_in:
+            yield k, segment(imgs)
+        return
+    ahead = 4
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = deque()
+        failure = None
+        try:
+            for k, imgs in frames_in:
+                pending.append((k, pool.submit(segment, imgs)))
+                if len(pending) > ahead:
+                    k0, fut = pending.popleft()
+                    yield k0, fut.result()
+        except RecordingError as exc:  # a frame that cannot be read: the ones before it first
+            failure = exc
+        while pending:
+            k0, fut = pending.popleft()
+            yield k0, fut.result()
+        if failure is not None:
+            raise failure
+
+
 def track_recording(rec: Recording, *, frames: range | None = None,
                     prior: MotionDatabase | None = None, config: TrackConfig | None = None,
                     shape: FlyShape | None = None, initial: np.ndarray | None = None,
@@ -225,8 +269,10 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     dt = 1.0 / rec.fps
     Q = process_noise(cfg.filter, dt)
     states, covs, res, ncorr, ious, status, iters, used = [], [], [], [], [], [], [], []
-    timing = {"read wait": 0.0, "segment": 0.0, "predict": 0.0, "register+update": 0.0,
-              "quality": 0.0}
+    # "segment" runs in its own thread, alongside the rest: "wait" is the tracker's wait for
+    # frames read and segmented
+    timing = {"wait": 0.0, "predict": 0.0, "register+update": 0.0, "quality": 0.0,
+              "segment": 0.0}
     model = None
     P = None
     run_predicted = 0
@@ -234,14 +280,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     done = []
     t_wait = time.perf_counter()
     try:
-        for k, imgs in iter_frames(rec, frames, workers=cfg.read_workers):
-            t0 = time.perf_counter()
-            timing["read wait"] += t0 - t_wait
-            sg = [s(img) for s, img in zip(segs, imgs, strict=True)]
-            targets = prepare_targets(sg, search_px=cfg.register.search_px,
-                                      search_fraction=cfg.register.search_fraction)
+        for k, targets in _targets_ahead(rec, frames, segs, cfg, timing):
             t1 = time.perf_counter()
-            timing["segment"] += t1 - t0
+            timing["wait"] += t1 - t_wait
             prior_used = False
             if model is None:
                 if initial is not None:
@@ -282,7 +323,11 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 b = update(model, cv, P_pred, correspond, short, refine)
                 start, mean = (a, x_pred) if _fit_cost(a) <= _fit_cost(b) else (b, cv)
                 rest = replace(fcfg, iterations=max(fcfg.iterations - short.iterations, 1))
-                upd = update(model, mean, P_pred, correspond, rest, refine, x_start=start.x)
+                more = {}
+                if cfg.hypothesis_continue:  # the winner's fit goes on where it stopped
+                    more = {"corr_start": start.corr, "first_iteration": short.iterations + 1}
+                upd = update(model, mean, P_pred, correspond, rest, refine, x_start=start.x,
+                             **more)
             else:
                 upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
             masks = None  # the final state's part masks, once rendered
