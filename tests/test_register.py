@@ -196,3 +196,29 @@ def test_occluding_points_are_the_outline_with_outward_normals(a, b, off):
     true /= np.linalg.norm(true, axis=1, keepdims=True)
     assert np.all(np.einsum("ij,ij->i", true, nrm) > 0.7)
     assert np.allclose(np.linalg.norm(nrm, axis=1), 1.0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000))
+def test_compiled_residuals_are_the_kinematic_chain_and_eq14(seed):
+    """The filter's residuals for many poses at once equal Eq. 14 on the world points of
+    Eqs. 5-6 (numpy), for body and wing points alike."""
+    from flytrack.camera import point_ray_residual
+    from flytrack.register import Correspondences, residuals, world_points
+
+    rng = np.random.default_rng(seed)
+    model = FlyModel()
+    M = 60
+    group = rng.integers(0, 3, M)
+    local = rng.normal(size=(M, 3))
+    n = rng.normal(size=(M, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    m = np.cross(rng.normal(size=(M, 3)), n)
+    z = np.zeros(M)
+    corr = Correspondences(group, local, n, m, np.zeros(M, int), z, z, np.zeros((M, 2)),
+                           np.zeros((M, 2)), np.zeros((M, 2)))
+    poses = np.zeros((7, 15))
+    poses[:, :3] = rng.normal(size=(7, 3))
+    poses[:, 3:] = Rotation.random(21, random_state=seed).as_quat().reshape(7, 12)
+    want = point_ray_residual(world_points(model, poses, group, local), n[None], m[None])
+    np.testing.assert_allclose(residuals(model, poses, corr), want, atol=1e-12)

@@ -356,13 +356,53 @@ def test_refining_by_search_tracks_like_refining_by_rendering(flight_recording):
     assert all(s == "ok" for s in res.status)
 
 
-def test_frames_segmented_ahead_in_threads_track_as_frames_segmented_in_turn(flight_recording):
-    """The reader and segmentation threads change nothing but speed: same order, same
-    segmenter history, the same poses to the last bit."""
+@pytest.mark.parametrize("process", [True, False])
+def test_frames_segmented_ahead_track_as_frames_segmented_in_turn(flight_recording, process):
+    """The reader threads and the segmenting process (or thread) change nothing but speed:
+    same order, same segmenter history, the same poses to the last bit."""
     rec = load_recording(flight_recording)
     a = track_recording(rec, frames=range(0, 10), config=TrackConfig(read_workers=0))
     b = track_recording(load_recording(flight_recording), frames=range(0, 10),
-                        config=TrackConfig(read_workers=2))
+                        config=TrackConfig(read_workers=2, segment_process=process))
     assert list(a.frames) == list(b.frames) == list(range(10))
     np.testing.assert_array_equal(a.state, b.state)
     assert b.timing["segment"] > 0
+
+
+@pytest.mark.parametrize("process", [True, False])
+def test_a_corrupt_frame_read_ahead_keeps_the_frames_before_it(flight_recording, tmp_path,
+                                                               process):
+    rec_dir = tmp_path / "rec"
+    shutil.copytree(flight_recording, rec_dir)
+    (rec_dir / "cam3" / "000006.png").write_bytes(b"broken")
+    rec = load_recording(rec_dir)
+    result = track_recording(rec, frames=range(0, 12),
+                             config=TrackConfig(read_workers=2, segment_process=process))
+    assert result.n == 6 and "000006.png" in result.message
+
+
+@given(st.integers(0, 10_000), st.booleans())
+def test_the_window_search_finds_the_brute_force_best_window(seed, quaternion):
+    from flytrack.kernels import best_window
+
+    rng = np.random.default_rng(seed)
+    N, m = 40, 4
+    f = rng.normal(size=(2, N, 4 if quaternion else 3))
+    f /= np.linalg.norm(f, axis=2, keepdims=True)
+    h = rng.normal(size=(2, m, f.shape[2]))
+    h /= np.linalg.norm(h, axis=2, keepdims=True)
+    valid = rng.random(N) < 0.7
+    rows = np.sort(rng.choice(N, 25, replace=False)).astype(np.int64)
+
+    def dist(a, b):
+        d = a @ b
+        return np.sqrt(max(2 - 2 * abs(d), 0)) if quaternion else 0.5 * np.sqrt(max(2 - 2 * d, 0))
+
+    costs = [sum(dist(f[w, rows[j - m + 1 + i]], h[w, i]) for i in range(m) for w in range(2))
+             if valid[rows[j]] else np.inf for j in range(m - 1, len(rows))]
+    j, cost = best_window(f[0], f[1], h[0], h[1], rows, valid, quaternion)
+    if np.all(np.isinf(costs)):
+        assert j == -1
+    else:
+        assert j == m - 1 + int(np.argmin(costs))
+        assert cost == pytest.approx(min(costs), rel=1e-12)

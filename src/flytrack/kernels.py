@@ -15,10 +15,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["gate", "occluding_points", "pluecker_rays", "roll_symmetry_step", "search_edges"]
+__all__ = ["best_window", "gate", "occluding_points", "occluding_points_blocks",
+           "pluecker_rays", "point_ray_residuals",
+           "roll_symmetry_step", "search_edges", "slab_hulls"]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _spline_normal(pts, start, count, j, step):
     """Unit normal (right of travel) at pixel j of the closed contour pts[start:start+count]
     from the closed uniform cubic B-spline whose control points are every step-th pixel."""
@@ -49,7 +51,7 @@ def _spline_normal(pts, start, count, j, step):
     return nx / norm, ny / norm
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def occluding_points(pts, starts, signs, rel, w, h, step, on_px):
     """Model points on a silhouette's outer boundary and the boundary's outward normals.
 
@@ -128,7 +130,27 @@ def occluding_points(pts, starts, signs, rel, w, h, step, on_px):
     return idx, normals
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
+def _bilinear(image, ox, oy, w, h, ch, x, y):
+    """The tile (origin ox, oy; size w x h) of channel ch at (x, y), bilinear, 0 outside."""
+    if not (x > -1.0 and y > -1.0 and x < w and y < h):
+        return 0.0
+    x0 = int(np.floor(x))
+    y0 = int(np.floor(y))
+    fx = x - x0
+    fy = y - y0
+    v = 0.0
+    for yy, wy in ((y0, 1.0 - fy), (y0 + 1, fy)):
+        if yy < 0 or yy >= h or wy == 0.0:
+            continue
+        for xx, wx in ((x0, 1.0 - fx), (x0 + 1, fx)):
+            if xx < 0 or xx >= w or wx == 0.0:
+                continue
+            v += wy * wx * image[oy + yy, ox + xx, ch]
+    return v
+
+
+@njit(cache=True, nogil=True)
 def search_edges(image, origin, size, rel, normal, channel, search, step):
     """Signed distance along each normal to the nearest edge of its mask, or NaN.
 
@@ -137,46 +159,64 @@ def search_edges(image, origin, size, rel, normal, channel, search, step):
     channel ``channel[i]``, at samples ``s = -search[i], -search[i] + step, ..`` up to
     ``+search[i]`` along ``normal[i]``, bilinearly interpolated. The edge is where the
     mask crosses 0.5 from inside to outside, linearly interpolated between samples; the
-    crossing nearest to the start wins.
+    crossing nearest to the start wins (the first along the normal, of two as near).
+
+    The intervals between samples are visited outwards from the start, nearest first, and
+    the search ends when no interval left can hold a nearer crossing: the profile is
+    sampled only as far as the edge.
     """
     n = rel.shape[0]
     out = np.full(n, np.nan)
+    prof = np.empty(4096)
     for i in range(n):
         L = int(np.floor(2.0 * search[i] / step + 0.5)) + 1
-        w = size[i, 0]
-        h = size[i, 1]
-        ch = channel[i]
-        prev = 0.0
+        if L < 2 or L > prof.shape[0]:
+            continue
+        w, h, ch = size[i, 0], size[i, 1], channel[i]
+        ox, oy = origin[i, 0], origin[i, 1]
+        px, py, nx, ny = rel[i, 0], rel[i, 1], normal[i, 0], normal[i, 1]
+        s0 = -search[i]
+        # the interval (between samples j-1 and j) that holds s = 0, or the nearest one
+        jc = int(np.floor((0.0 - s0) / step)) + 1
+        jc = min(max(jc, 1), L - 1)
+        lo, hi = jc - 1, jc  # the samples computed so far: lo .. hi
+        prof[lo] = _bilinear(image, ox, oy, w, h, ch, px + (s0 + lo * step) * nx,
+                             py + (s0 + lo * step) * ny)
+        prof[hi] = _bilinear(image, ox, oy, w, h, ch, px + (s0 + hi * step) * nx,
+                             py + (s0 + hi * step) * ny)
+        left, right = jc - 1, jc + 1  # the next intervals to visit on either side
+        j = jc
         best = np.inf
-        for j in range(L):
-            s = -search[i] + j * step
-            x = rel[i, 0] + s * normal[i, 0]
-            y = rel[i, 1] + s * normal[i, 1]
-            v = 0.0
-            if x > -1.0 and y > -1.0 and x < w and y < h:
-                x0 = int(np.floor(x))
-                y0 = int(np.floor(y))
-                fx = x - x0
-                fy = y - y0
-                for yy, wy in ((y0, 1.0 - fy), (y0 + 1, fy)):
-                    if yy < 0 or yy >= h or wy == 0.0:
-                        continue
-                    for xx, wx in ((x0, 1.0 - fx), (x0 + 1, fx)):
-                        if xx < 0 or xx >= w or wx == 0.0:
-                            continue
-                        v += wy * wx * image[origin[i, 1] + yy, origin[i, 0] + xx, ch]
-            if j > 0 and prev >= 0.5 and v < 0.5:
-                frac = (prev - 0.5) / max(prev - v, 1e-6)
-                where = s - step + frac * step
-                if abs(where) < abs(best):
-                    best = where
-            prev = v
-        if np.isfinite(best):
-            out[i] = best
+        best_j = L
+        while True:
+            a, b = prof[j - 1], prof[j]
+            if a >= 0.5 and b < 0.5:
+                where = s0 + (j - 1) * step + (a - 0.5) / max(a - b, 1e-6) * step
+                if abs(where) < best or (abs(where) == best and j < best_j):
+                    best = abs(where)
+                    best_j = j
+                    out[i] = where
+            # the nearer of the next intervals, by the distance of its near end to 0
+            dl = abs(s0 + left * step) if left >= 1 else np.inf
+            dr = abs(s0 + (right - 1) * step) if right <= L - 1 else np.inf
+            if min(dl, dr) > best or (dl == np.inf and dr == np.inf):
+                break
+            if dl <= dr:
+                j = left
+                left -= 1
+                lo = j - 1
+                s = s0 + lo * step
+                prof[lo] = _bilinear(image, ox, oy, w, h, ch, px + s * nx, py + s * ny)
+            else:
+                j = right
+                right += 1
+                hi = j
+                s = s0 + hi * step
+                prof[hi] = _bilinear(image, ox, oy, w, h, ch, px + s * nx, py + s * ny)
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _quat_matrix(q):
     """Rotation matrix of a unit scalar-last quaternion (Eq. 4)."""
     x, y, z, w = q[0], q[1], q[2], q[3]
@@ -193,7 +233,7 @@ def _quat_matrix(q):
     return R
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _top_eigenvector(N):
     """Unit eigenvector of the largest eigenvalue of a symmetric 4 x 4 matrix (cyclic
     Jacobi rotations)."""
@@ -234,7 +274,7 @@ def _top_eigenvector(N):
     return v / np.sqrt(np.sum(v * v))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _normalize_quats(x):
     for s in (3, 7, 11):
         n = np.sqrt(x[s] ** 2 + x[s + 1] ** 2 + x[s + 2] ** 2 + x[s + 3] ** 2)
@@ -242,7 +282,7 @@ def _normalize_quats(x):
             x[s + k] /= n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def roll_symmetry_step(P, hinges, moments, sums, min_projection, max_roll):
     """One pass of the roll-symmetry projection w2 (Appendix, Eqs. A1-A6) of states
     (S, 15) with unit quaternions; see :func:`flytrack.constraints.roll_symmetry`.
@@ -311,7 +351,7 @@ def roll_symmetry_step(P, hinges, moments, sums, min_projection, max_roll):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def gate(offset, keys, ok, n_keys, min_gate, k_mad):
     """Robust gate per group of equal ``keys``: of the candidates ``ok``, True where the
     offset lies within ``max(min_gate, k_mad * 1.4826 * MAD)`` of its group's median."""
@@ -330,7 +370,7 @@ def gate(offset, keys, ok, n_keys, min_gate, k_mad):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pluecker_rays(pixels, cam, back, centers):
     """Pluecker lines (n, m) of (undistorted) pixels (K, 2) seen by cameras ``cam``:
     ``n = normalize(back[c] [e; 1])`` with ``back[c] = R^T K^-1``, ``m = C_c x n`` (Eq. 13)."""
@@ -351,3 +391,160 @@ def pluecker_rays(pixels, cam, back, centers):
         m[i, 1] = C[2] * d0 - C[0] * d2
         m[i, 2] = C[0] * d1 - C[1] * d0
     return n, m
+
+
+@njit(cache=True, nogil=True)
+def slab_hulls(rings):
+    """Convex hulls of consecutive ring pairs of a tube's projected rings (n_u, n_v, 2)
+    (integer pixels), by Andrew's monotone chain: their points one hull after the other
+    and where each starts (n_u - 1 + 1 offsets), each hull in order around it."""
+    n_u, n_v = rings.shape[0], rings.shape[1]
+    out = np.empty(((n_u - 1) * (2 * n_v + 1), 2), rings.dtype)
+    starts = np.zeros(n_u, np.int64)
+    pos = 0
+    pts = np.empty((2 * n_v, 2), rings.dtype)
+    hull = np.empty((4 * n_v + 1, 2), rings.dtype)
+    for i in range(n_u - 1):
+        pts[:n_v] = rings[i]
+        pts[n_v:] = rings[i + 1]
+        key = np.empty(2 * n_v, np.int64)  # by x, then y
+        for j in range(2 * n_v):
+            key[j] = (np.int64(pts[j, 0]) + (1 << 30)) * (1 << 32) + np.int64(pts[j, 1]) + (1 << 30)
+        order = np.argsort(key, kind="mergesort")
+        k = 0
+        for sweep in range(2):  # lower hull, then upper hull
+            base = k
+            for jj in range(2 * n_v):
+                j = order[jj] if sweep == 0 else order[2 * n_v - 1 - jj]
+                while k >= base + 2:
+                    ax = hull[k - 1, 0] - hull[k - 2, 0]
+                    ay = hull[k - 1, 1] - hull[k - 2, 1]
+                    bx = pts[j, 0] - hull[k - 2, 0]
+                    by = pts[j, 1] - hull[k - 2, 1]
+                    if ax * by - ay * bx > 0:
+                        break
+                    k -= 1
+                hull[k] = pts[j]
+                k += 1
+            k -= 1  # the last point of each half starts the other
+        if k < 1:
+            k = 1
+        out[pos:pos + k] = hull[:k]
+        pos += k
+        starts[i + 1] = pos
+    return out[:pos], starts
+
+
+@njit(cache=True, nogil=True)
+def point_ray_residuals(poses, group, local, n, m, hinge_left, hinge_right):
+    """Point-to-ray residuals ``X x n - m`` (S, M, 3) of M correspondences at S poses
+    (Eq. 14): X is model point ``local[j]`` of part ``group[j]`` (0 body, 1 left wing,
+    2 right wing) through the kinematic chain of Eqs. 5-6, ``X = T + Rb (Rw x + T_bw)``."""
+    S = poses.shape[0]
+    M = group.shape[0]
+    out = np.empty((S, M, 3))
+    for s in range(S):
+        p = poses[s]
+        Rb = _quat_matrix(p[3:7] / np.sqrt(np.sum(p[3:7] ** 2)))
+        Rl = _quat_matrix(p[7:11] / np.sqrt(np.sum(p[7:11] ** 2)))
+        Rr = _quat_matrix(p[11:15] / np.sqrt(np.sum(p[11:15] ** 2)))
+        for j in range(M):
+            x0, x1, x2 = local[j, 0], local[j, 1], local[j, 2]
+            g = group[j]
+            if g != 0:
+                Rw = Rl if g == 1 else Rr
+                h = hinge_left if g == 1 else hinge_right
+                y0 = Rw[0, 0] * x0 + Rw[0, 1] * x1 + Rw[0, 2] * x2 + h[0]
+                y1 = Rw[1, 0] * x0 + Rw[1, 1] * x1 + Rw[1, 2] * x2 + h[1]
+                y2 = Rw[2, 0] * x0 + Rw[2, 1] * x1 + Rw[2, 2] * x2 + h[2]
+                x0, x1, x2 = y0, y1, y2
+            X0 = Rb[0, 0] * x0 + Rb[0, 1] * x1 + Rb[0, 2] * x2 + p[0]
+            X1 = Rb[1, 0] * x0 + Rb[1, 1] * x1 + Rb[1, 2] * x2 + p[1]
+            X2 = Rb[2, 0] * x0 + Rb[2, 1] * x1 + Rb[2, 2] * x2 + p[2]
+            out[s, j, 0] = X1 * n[j, 2] - X2 * n[j, 1] - m[j, 0]
+            out[s, j, 1] = X2 * n[j, 0] - X0 * n[j, 2] - m[j, 1]
+            out[s, j, 2] = X0 * n[j, 1] - X1 * n[j, 0] - m[j, 2]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def best_window(feat_left, feat_right, hist_left, hist_right, rows, valid, chord_of_quaternions):
+    """Eq. 8's search: the window of m consecutive database rows (among ``rows``) that best
+    matches the last m tracked wing states, and its summed distance.
+
+    Row features and history features are unit vectors (quaternions, or span directions);
+    the distance of one sample is, per wing, the chord ``sqrt(2 - 2 |a.b|)`` of the
+    quaternions up to sign or half the chord ``sqrt(2 - 2 a.b)`` of the spans. The window
+    ending at row position j holds positions j-m+1 .. j; it counts when ``valid`` at its
+    last row. Returns (position of the best window's last row in ``rows``, its cost), or
+    (-1, inf).
+    """
+    m = hist_left.shape[0]
+    k = hist_left.shape[1]
+    best = np.inf
+    best_j = -1
+    for j in range(m - 1, rows.shape[0]):
+        if not valid[rows[j]]:
+            continue
+        cost = 0.0
+        for i in range(m):
+            r = rows[j - m + 1 + i]
+            for feats, hist in ((feat_left, hist_left), (feat_right, hist_right)):
+                dot = 0.0
+                for c in range(k):
+                    dot += feats[r, c] * hist[i, c]
+                if chord_of_quaternions:
+                    cost += np.sqrt(max(2.0 - 2.0 * abs(dot), 0.0))
+                else:
+                    cost += 0.5 * np.sqrt(max(2.0 - 2.0 * dot, 0.0))
+            if cost >= best:
+                break
+        if cost < best:
+            best = cost
+            best_j = j
+    return best_j, best
+
+
+@njit(cache=True, nogil=True)
+def occluding_points_blocks(pts, starts, signs, contour_block, point_start, point_count, boxes,
+                            rel, step, on_px, max_points):
+    """:func:`occluding_points` for many silhouettes at once (one per camera and part).
+
+    Block b: model points ``rel[point_start[b]:point_start[b] + point_count[b]]`` (pixels
+    in its box, ``boxes[b] = (w, h)``); its contours are those c with
+    ``contour_block[c] == b`` (contiguous, in order). Each block keeps at most
+    ``max_points`` of its points, evenly spread along its contours. Returns the kept
+    points' indices into ``rel``, their normals and their blocks.
+    """
+    n_blocks = point_start.shape[0]
+    idx_out = np.empty(rel.shape[0], np.int64)
+    nrm_out = np.empty((rel.shape[0], 2))
+    blk_out = np.empty(rel.shape[0], np.int64)
+    m = 0
+    c0 = 0
+    n_contours = contour_block.shape[0]
+    for b in range(n_blocks):
+        c1 = c0
+        while c1 < n_contours and contour_block[c1] == b:
+            c1 += 1
+        if c1 == c0:
+            continue
+        a, z = starts[c0], starts[c1]
+        local_starts = starts[c0:c1 + 1] - a
+        p0 = point_start[b]
+        idx, nrm = occluding_points(pts[a:z], local_starts, signs[c0:c1],
+                                    rel[p0:p0 + point_count[b]], boxes[b, 0], boxes[b, 1],
+                                    step, on_px)
+        k = idx.shape[0]
+        if k > max_points:
+            pick = np.round(np.linspace(0.0, k - 1.0, max_points)).astype(np.int64)
+        else:
+            pick = np.arange(k)
+        for j in range(pick.shape[0]):
+            idx_out[m] = p0 + idx[pick[j]]
+            nrm_out[m, 0] = nrm[pick[j], 0]
+            nrm_out[m, 1] = nrm[pick[j], 1]
+            blk_out[m] = b
+            m += 1
+        c0 = c1
+    return idx_out[:m], nrm_out[:m], blk_out[:m]

@@ -32,6 +32,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from .errors import InputError
+from .kernels import best_window
 from .kinematics import finite_runs
 from .model import align_state, normalize_state
 
@@ -56,11 +57,10 @@ def constant_velocity(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
     cur = np.asarray(cur, float)
     out = np.empty(15)
     out[:3] = 2 * cur[:3] - prev[:3]
-    b0, b1 = _rot(prev[3:7]), _rot(cur[3:7])
-    out[3:7] = (b1 * (b0.inv() * b1)).as_quat()[0]
-    for s in (slice(7, 11), slice(11, 15)):
-        w0, w1 = _rot(prev[s]), _rot(cur[s])
-        out[s] = ((w1 * w0.inv()) * w1).as_quat()[0]
+    r0, r1 = _rot(prev[3:15]), _rot(cur[3:15])  # body, left wing, right wing at once
+    inv0 = r0.inv()
+    out[3:7] = (r1[0] * (inv0[0] * r1[0])).as_quat()
+    out[7:15] = ((r1[1:] * inv0[1:]) * r1[1:]).as_quat().ravel()
     return align_state(normalize_state(out), cur)
 
 
@@ -187,30 +187,15 @@ class MotionDatabase:
             [2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w)]))
 
     def _match_rows(self, h: np.ndarray, rows) -> tuple[float, float, int]:
+        """Eq. 8 over ``rows`` of the scaled copies (all when None), compiled."""
+        idx = np.arange(len(self._scale)) if rows is None else np.asarray(rows, np.int64)
         wl, wr = self._wings
-        valid, scale = self._valid, self._scale
-        if rows is not None:
-            wl, wr, valid, scale = wl[rows], wr[rows], valid[rows], scale[rows]
-        d = 0.0
-        for wings, qh in ((wl, h[:, 7:11]), (wr, h[:, 11:15])):
-            dots = wings @ self._features(qh).T  # (N, m)
-            if self.match_on == "quaternion":
-                # chord distance of unit quaternions up to sign: |a - b| = sqrt(2 - 2 |a.b|)
-                d = d + np.sqrt(np.maximum(2.0 - 2.0 * np.abs(dots), 0.0))
-            else:
-                # half the chord distance of unit span vectors: for a small rotation of the
-                # span by a, a / 2, as the quaternions' chord distance would be
-                d = d + 0.5 * np.sqrt(np.maximum(2.0 - 2.0 * dots, 0.0))
-        n, m = len(d), self.m
-        cost = np.full(n, np.inf)
-        acc = np.zeros(n - m + 1)
-        for i in range(m):  # the window ending at j holds samples j-m+1 .. j
-            acc += d[i:n - m + 1 + i, i]
-        cost[m - 1:] = acc
-        cost[~valid] = np.inf
-        j = int(np.argmin(cost))
-        jj = int(rows[j]) if rows is not None else j
-        return float(cost[j] / (2 * m)), float(scale[j]), jj
+        j, cost = best_window(wl, wr, self._features(h[:, 7:11]), self._features(h[:, 11:15]),
+                              idx, self._valid, self.match_on == "quaternion")
+        if j < 0:
+            return float("inf"), float("nan"), -1
+        jj = int(idx[j])
+        return float(cost / (2 * self.m)), float(self._scale[jj]), jj
 
     def _still(self, h: np.ndarray) -> bool:
         """True when neither wing moved over the history: a still window matches any

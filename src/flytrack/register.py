@@ -23,10 +23,16 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .camera import Camera, point_ray_residual
-from .kernels import gate, occluding_points, pluecker_rays, search_edges
+from .camera import Camera
+from .kernels import (
+    gate,
+    occluding_points_blocks,
+    pluecker_rays,
+    point_ray_residuals,
+    search_edges,
+)
 from .model import FlyModel, rotation_matrices
-from .render import render_rings
+from .render import fill_projected
 from .segment import Segmentation
 
 __all__ = ["GROUPS", "Correspondences", "RegisterConfig", "frame_targets", "register", "research",
@@ -114,9 +120,12 @@ def world_points(model: FlyModel, poses: np.ndarray, group: np.ndarray,
 
 
 def residuals(model: FlyModel, poses: np.ndarray, corr: Correspondences) -> np.ndarray:
-    """Point-to-ray residual vectors (S, M, 3) in mm of the correspondences at poses (S, 15)."""
-    X = world_points(model, np.atleast_2d(poses), corr.group, corr.local)
-    return point_ray_residual(X, corr.n[None], corr.m[None])
+    """Point-to-ray residual vectors (S, M, 3) in mm of the correspondences at poses (S, 15)
+    (Eq. 14, compiled: the filter asks it for every sigma point at every iteration)."""
+    return point_ray_residuals(np.ascontiguousarray(np.atleast_2d(poses), dtype=float),
+                               corr.group.astype(np.int64), np.ascontiguousarray(corr.local),
+                               np.ascontiguousarray(corr.n), np.ascontiguousarray(corr.m),
+                               model.hinges["left_wing"], model.hinges["right_wing"])
 
 
 @dataclass
@@ -269,47 +278,78 @@ def _match(cands: _Candidates | None, cameras: list[Camera], targets,
                            edge_px=edge, normal_px=nrm)
 
 
-def _rendered_candidates(model: FlyModel, geo: _PoseGeometry, camera: Camera, cam_index: int,
-                         group: str, cfg: RegisterConfig, search: float) -> _Candidates | None:
-    """A part group's model points on its occluding contour in one view, with the
-    contour's outward normals: the group's silhouette rendered, its outer boundary made a
-    closed B-spline, the outermost model point kept per boundary sample."""
-    local = geo.local[group]
-    world = geo.world[group]
-    if np.any(camera.depth(world) <= 0):
+def _rendered_candidates(model: FlyModel, geo: _PoseGeometry, cameras: list[Camera], targets,
+                         groups: list[str], cfg: RegisterConfig) -> _Candidates | None:
+    """The model points of each part group on its occluding contour in each view, with the
+    contour's outward normals: each group's silhouette rendered, its outer boundary made a
+    closed B-spline, the outermost model point kept per boundary sample (compiled, every
+    view and group in one call)."""
+    local = np.concatenate([geo.local[g] for g in groups])
+    world = np.concatenate([geo.world[g] for g in groups])
+    sizes = [len(geo.local[g]) for g in groups]
+    first = np.r_[0, np.cumsum(sizes)]
+    pxs, contours, signs, owner, point_start, point_count, boxes, block = ([] for _ in range(8))
+    for c, (cam, tgt) in enumerate(zip(cameras, targets, strict=True)):
+        if tgt is None:
+            continue
+        Xc = cam.to_camera(world)
+        px = cam.project(world)
+        base = sum(len(p) for p in pxs)
+        pxs.append(px)
+        for gi, g in enumerate(groups):
+            sl = slice(first[gi], first[gi + 1])
+            if np.any(Xc[sl, 2] <= 0):
+                continue
+            lo = np.floor(px[sl].min(axis=0)).astype(int) - 3
+            hi = np.ceil(px[sl].max(axis=0)).astype(int) + 4
+            w, h = hi - lo
+            if w <= 0 or h <= 0 or w * h > 4 * cam.width * cam.height:
+                continue
+            sil = np.zeros((h, w), np.uint8)
+            at = first[gi]
+            for p in GROUPS[g]:  # the group's points are its parts' rings, one after another
+                shape = geo.rings[p].shape[:2]
+                n = shape[0] * shape[1]
+                fill_projected(px[at:at + n].reshape(shape + (2,)), sil,
+                               (lo[0], lo[1], hi[0], hi[1]),
+                               closed_outline=model.parts[p].closed_outline)
+                at += n
+            found, _ = cv2.findContours(sil, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            found = [f[:, 0, :] for f in found if len(f) >= 4]
+            if not found:
+                continue
+            b = len(point_start)
+            for f in found:
+                contours.append(f)
+                # an outer contour's orientation (the sign of its area) says on which side
+                # of the direction of travel its outside lies
+                signs.append(1.0 if cv2.contourArea(f, oriented=True) > 0 else -1.0)
+                owner.append(b)
+            point_start.append(base + first[gi])
+            point_count.append(sizes[gi])
+            boxes.append((w, h))
+            block.append((c, gi, lo))
+    if not block:
         return None
-    px = camera.project(world)
-    pad = 3
-    x0 = int(np.floor(px[:, 0].min())) - pad
-    y0 = int(np.floor(px[:, 1].min())) - pad
-    x1 = int(np.ceil(px[:, 0].max())) + pad + 1
-    y1 = int(np.ceil(px[:, 1].max())) + pad + 1
-    w, h = x1 - x0, y1 - y0
-    if w <= 0 or h <= 0 or w * h > 4 * camera.width * camera.height:
+    px_all = np.vstack(pxs)
+    # each block's points relative to its own box
+    rel = px_all.copy()
+    for (_, _, lo), p0, n in zip(block, point_start, point_count, strict=True):
+        rel[p0:p0 + n] -= lo
+    starts = np.r_[0, np.cumsum([len(f) for f in contours])].astype(np.int64)
+    idx, normals, blk = occluding_points_blocks(
+        np.vstack(contours).astype(np.int64), starts, np.array(signs), np.array(owner, np.int64),
+        np.array(point_start, np.int64), np.array(point_count, np.int64),
+        np.array(boxes, np.int64), rel, max(1, int(round(cfg.spline_spacing_px))),
+        float(cfg.on_contour_px), int(cfg.max_points_per_group))
+    if idx.size == 0:
         return None
-    sil = np.zeros((h, w), np.uint8)
-    for p in GROUPS[group]:
-        render_rings(geo.rings[p], camera, sil, box=(x0, y0, x1, y1),
-                     closed_outline=model.parts[p].closed_outline, antialias=False)
-    contours, _ = cv2.findContours(sil, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    contours = [c[:, 0, :] for c in contours if len(c) >= 4]
-    if not contours:
-        return None
-    # an outer contour's orientation (the sign of its area) says on which side of the
-    # direction of travel its outside lies
-    signs = np.array([1.0 if cv2.contourArea(c, oriented=True) > 0 else -1.0
-                      for c in contours])
-    starts = np.r_[0, np.cumsum([len(c) for c in contours])].astype(np.int64)
-    on, normals = occluding_points(np.vstack(contours).astype(np.int64), starts, signs,
-                                   px - [x0, y0], w, h, max(1, int(round(cfg.spline_spacing_px))),
-                                   float(cfg.on_contour_px))
-    if on.size == 0:
-        return None
-    if on.size > cfg.max_points_per_group:
-        pick = np.linspace(0, on.size - 1, cfg.max_points_per_group).round().astype(int)
-        on, normals = on[pick], normals[pick]
-    return _Candidates(np.full(on.size, GROUP_INDEX[group]), local[on], world[on],
-                       np.full(on.size, cam_index), px[on], normals)
+    cam_of = np.array([bk[0] for bk in block])[blk]
+    group_of = np.array([GROUP_INDEX[groups[bk[1]]] for bk in block])[blk]
+    # the index within the camera's points, for the local and world point
+    within = idx - np.array([p0 - first[bk[1]] for bk, p0 in zip(block, point_start,
+                                                                  strict=True)])[blk]
+    return _Candidates(group_of, local[within], world[within], cam_of, px_all[idx], normals)
 
 
 @dataclass
@@ -391,13 +431,8 @@ def register(model: FlyModel, pose: np.ndarray, cameras: list[Camera], targets,
     if reuse:
         wings = reuse_wings.select(reuse_wings.group != GROUP_INDEX["body"])
         items.append(_research_candidates(model, pose, cameras, targets, wings))
-    for c, (cam, tgt) in enumerate(zip(cameras, targets, strict=True)):
-        if tgt is None:
-            continue
-        items.append(_rendered_candidates(model, geo, cam, c, "body", cfg, tgt.search))
-        if not reuse:
-            for group in ("left_wing", "right_wing"):
-                items.append(_rendered_candidates(model, geo, cam, c, group, cfg, tgt.search))
+    groups = ["body"] if reuse else list(GROUPS)
+    items.append(_rendered_candidates(model, geo, cameras, targets, groups, cfg))
     return _match(_Candidates.concatenate(items), cameras, targets, cfg)
 
 
@@ -406,8 +441,9 @@ def _research_candidates(model: FlyModel, pose: np.ndarray, cameras: list[Camera
     """The points of ``corr`` at ``pose``, projected, with their previous normals."""
     if not len(corr):
         return None
-    keep = np.array([targets[c] is not None for c in corr.camera], bool)
-    corr = corr.select(keep)
+    keep = np.array([t is not None for t in targets], bool)[corr.camera]
+    if not keep.all():
+        corr = corr.select(keep)
     if not len(corr):
         return None
     X = world_points(model, pose[None], corr.group, corr.local)[0]

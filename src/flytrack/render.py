@@ -14,8 +14,9 @@ import cv2
 import numpy as np
 
 from .camera import Camera
+from .kernels import slab_hulls
 
-__all__ = ["bounding_box", "render_rings"]
+__all__ = ["bounding_box", "fill_projected", "render_rings"]
 
 _SHIFT = 4
 _SCALE = float(1 << _SHIFT)
@@ -66,10 +67,17 @@ def render_rings(rings_world: np.ndarray, camera: Camera, out: np.ndarray, *,
     _fill(out, _fixed(px, offset), closed_outline, cv2.LINE_AA if antialias else cv2.LINE_8)
 
 
+def fill_projected(rings_px: np.ndarray, out: np.ndarray, box: tuple[int, int, int, int], *,
+                   closed_outline: bool = False) -> None:
+    """:func:`render_rings` (not antialiased) of rings already projected (n_u, n_v, 2), in
+    front of the camera: what registration, which has projected the points, draws."""
+    _fill(out, _fixed(rings_px, np.array(box[:2], dtype=float)), closed_outline, cv2.LINE_8)
+
+
 def _fill(out: np.ndarray, fixed: np.ndarray, closed_outline: bool, line: int) -> None:
     if closed_outline:
         cv2.fillPoly(out, [fixed[0]], 255, line, _SHIFT)
         return
-    for i in range(len(fixed) - 1):
-        hull = cv2.convexHull(np.concatenate([fixed[i], fixed[i + 1]]))
-        cv2.fillConvexPoly(out, hull, 255, line, _SHIFT)
+    hulls, starts = slab_hulls(np.ascontiguousarray(fixed))
+    for a, b in zip(starts[:-1], starts[1:], strict=True):
+        cv2.fillConvexPoly(out, hulls[a:b], 255, line, _SHIFT)

@@ -14,8 +14,6 @@ Frames are decoded ahead in threads while the tracker works. Every frame gets a 
 from __future__ import annotations
 
 import time
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -24,8 +22,9 @@ from .autoinit import auto_initialize
 from .errors import RecordingError
 from .filter import FilterConfig, process_noise, update
 from .init import pose_from_landmarks, registration_model, triangulate_init_points
-from .io import Recording, iter_frames
+from .io import Recording
 from .model import FlyModel, FlyShape
+from .pipeline import segmented_frames
 from .prior import MotionDatabase, constant_velocity
 from .recover import (
     RecoverConfig,
@@ -35,7 +34,7 @@ from .recover import (
     silhouette_iou,
     wing_hypotheses,
 )
-from .register import GROUP_INDEX, RegisterConfig, prepare_targets, register, research
+from .register import GROUP_INDEX, RegisterConfig, register, research
 from .segment import SegmentConfig, make_segmenters
 from .shape_fit import fit_body_shape
 
@@ -62,7 +61,10 @@ class TrackConfig:
     poor_residual_px: float = 2.0
     poor_iou: float = 0.6
     max_predicted: int = 10
-    read_workers: int = 2
+    # threads decoding frames (0: read and segment in turn, in the tracker's thread), and
+    # whether to segment in a child process where possible (pipeline.py)
+    read_workers: int = 1
+    segment_process: bool = True
     # fit the body's width profile and head to the first frame's masks: it makes the
     # silhouettes match better (benchmarks/init.py) but the masks' edges sit a little inside
     # the animal's, and on fast escapes the fitted body tracked worse; off by default
@@ -213,43 +215,6 @@ def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine
     return update(model, x_pred, P_pred, correspond, alone, refine, x_start=start), lost, None
 
 
-def _targets_ahead(rec: Recording, frames, segs, cfg: TrackConfig, timing: dict):
-    """``(k, targets)`` of each frame: decoded by the reader threads, then segmented in
-    order (a segmenter keeps a history) by one more thread, up to ``ahead`` frames ahead of
-    the tracker. ``timing["segment"]`` adds up that thread's time."""
-    rc = cfg.register
-
-    def segment(imgs):
-        t = time.perf_counter()
-        sg = [s(img) for s, img in zip(segs, imgs, strict=True)]
-        out = prepare_targets(sg, search_px=rc.search_px, search_fraction=rc.search_fraction)
-        timing["segment"] += time.perf_counter() - t
-        return out
-
-    frames_in = iter_frames(rec, frames, workers=cfg.read_workers)
-    if cfg.read_workers <= 0:
-        for k, imgs in frames_in:
-            yield k, segment(imgs)
-        return
-    ahead = 4
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        pending = deque()
-        failure = None
-        try:
-            for k, imgs in frames_in:
-                pending.append((k, pool.submit(segment, imgs)))
-                if len(pending) > ahead:
-                    k0, fut = pending.popleft()
-                    yield k0, fut.result()
-        except RecordingError as exc:  # a frame that cannot be read: the ones before it first
-            failure = exc
-        while pending:
-            k0, fut = pending.popleft()
-            yield k0, fut.result()
-        if failure is not None:
-            raise failure
-
-
 def track_recording(rec: Recording, *, frames: range | None = None,
                     prior: MotionDatabase | None = None, config: TrackConfig | None = None,
                     shape: FlyShape | None = None, initial: np.ndarray | None = None,
@@ -280,7 +245,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     done = []
     t_wait = time.perf_counter()
     try:
-        for k, targets in _targets_ahead(rec, frames, segs, cfg, timing):
+        for k, targets in segmented_frames(rec, frames, segs, cfg.register, timing=timing,
+                                           read_workers=cfg.read_workers,
+                                           process=cfg.segment_process):
             t1 = time.perf_counter()
             timing["wait"] += t1 - t_wait
             prior_used = False

@@ -1,0 +1,136 @@
+"""Frames read and segmented ahead of the tracker, in parallel with it.
+
+Segmentation keeps a history per camera, so it runs in frame order, in one place. Where
+the operating system can fork (Linux), that place is a child process: decoding and
+segmenting then share nothing with the tracker, not even Python's interpreter lock, and
+only each frame's small target masks come back. Elsewhere (or when a process cannot be
+started, as inside a daemonic worker) it is one thread beside the reader threads.
+Either way the targets, their order and the segmenters' history are those of segmenting
+every frame in turn; only the speed differs.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import queue
+import sys
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+
+from .errors import RecordingError
+from .io import Recording, iter_frames
+from .register import RegisterConfig, prepare_targets
+
+__all__ = ["segmented_frames"]
+
+_AHEAD = 4
+_PATIENCE_S = 300.0  # a frame that takes longer than this to read: the reader is stuck
+
+
+def _segment(segs, imgs, rc: RegisterConfig):
+    sg = [s(img) for s, img in zip(segs, imgs, strict=True)]
+    return prepare_targets(sg, search_px=rc.search_px, search_fraction=rc.search_fraction)
+
+
+def _worker(rec, frames, segs, rc, read_workers, out) -> None:
+    """The child process: every frame's targets, in order, then the end (or the error)."""
+    try:
+        for k, imgs in iter_frames(rec, frames, workers=read_workers):
+            t = time.perf_counter()
+            targets = _segment(segs, imgs, rc)
+            out.put(("frame", k, targets, time.perf_counter() - t))
+        out.put(("end",))
+    except RecordingError as exc:
+        out.put(("error", str(exc)))
+    except Exception as exc:  # noqa: BLE001 (reported to the tracker, which stops there)
+        out.put(("error", f"{type(exc).__name__}: {exc}"))
+
+
+def _in_process(rec, frames, segs, rc, read_workers, timing):
+    ctx = multiprocessing.get_context("fork")
+    out = ctx.Queue(maxsize=2 * _AHEAD)
+    proc = ctx.Process(target=_worker, args=(rec, list(frames), segs, rc, read_workers, out),
+                       daemon=True)
+    proc.start()
+    try:
+        waited = 0.0
+        while True:
+            try:
+                msg = out.get(timeout=1.0)
+            except queue.Empty:
+                waited += 1.0
+                if not proc.is_alive() or waited > _PATIENCE_S:
+                    raise RecordingError(f"{rec.path}: the frame reader stopped (exit code "
+                                         f"{proc.exitcode}, {waited:.0f} s without a frame)"
+                                         ) from None
+                continue
+            waited = 0.0
+            if msg[0] == "end":
+                return
+            if msg[0] == "error":
+                raise RecordingError(msg[1])
+            _, k, targets, seconds = msg
+            timing["segment"] += seconds
+            yield k, targets
+    finally:
+        proc.kill()
+        proc.join()
+        out.close()
+
+
+def _in_threads(rec, frames, segs, rc, read_workers, timing):
+    def segment(imgs):
+        t = time.perf_counter()
+        targets = _segment(segs, imgs, rc)
+        timing["segment"] += time.perf_counter() - t
+        return targets
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = deque()
+        failure = None
+        try:
+            for k, imgs in iter_frames(rec, frames, workers=read_workers):
+                pending.append((k, pool.submit(segment, imgs)))
+                if len(pending) > _AHEAD:
+                    k0, fut = pending.popleft()
+                    yield k0, fut.result()
+        except RecordingError as exc:  # a frame that cannot be read: the ones before it first
+            failure = exc
+        while pending:
+            k0, fut = pending.popleft()
+            yield k0, fut.result()
+        if failure is not None:
+            raise failure
+
+
+def _can_fork() -> bool:
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        return not multiprocessing.current_process().daemon
+    except Exception:  # noqa: BLE001
+        return False
+
+
+def segmented_frames(rec: Recording, frames, segs, rc: RegisterConfig, *, read_workers: int,
+                     process: bool = True, timing: dict | None = None):
+    """``(k, targets)`` of each frame of ``frames``, segmented by ``segs`` in order.
+
+    ``read_workers`` threads decode frames; 0 does everything in the caller's thread, in
+    turn. ``process``: segment in a child process where possible (see the module).
+    ``timing["segment"]`` adds up the time spent segmenting.
+    """
+    timing = timing if timing is not None else {"segment": 0.0}
+    timing.setdefault("segment", 0.0)
+    if read_workers <= 0:
+        for k, imgs in iter_frames(rec, frames, workers=0):
+            t = time.perf_counter()
+            targets = _segment(segs, imgs, rc)
+            timing["segment"] += time.perf_counter() - t
+            yield k, targets
+        return
+    if process and _can_fork():
+        yield from _in_process(rec, frames, segs, rc, read_workers, timing)
+    else:
+        yield from _in_threads(rec, frames, segs, rc, read_workers, timing)
