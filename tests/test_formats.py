@@ -177,3 +177,32 @@ def test_calib_cli_convert_and_check(tmp_path, capsys):
     code, out, err = run(["calib", "convert", str(rec / "calibration.csv"),
                           str(tmp_path / "x.toml"), "--sizes", "128x128"])
     assert code == 2 and "image size for each of its 3 cameras" in err and err.count("\n") == 1
+
+
+def test_a_video_recording_tracks_the_same_read_ahead_or_in_turn(tmp_path):
+    """Lossless video, no background given: the tracker's process decodes frames (to
+    estimate the background) before reading ahead starts; a video is then read ahead in
+    threads (a decoder does not survive a fork), to the same poses."""
+    import re
+
+    import cv2
+
+    from flytrack.synth import SynthConfig, synthesize
+    from flytrack.track import TrackConfig, track_recording
+
+    rec_dir = synthesize(tmp_path / "rec", SynthConfig(frames=8, size=256, fly_px=70.0, seed=84,
+                                                       masks=False))
+    text = (rec_dir / "recording.toml").read_text()
+    text = re.sub(r"(?m)^background.*\n", "", text)
+    for name in ("cam1", "cam2", "cam3"):
+        imgs = np.stack([cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+                         for p in sorted((rec_dir / name).glob("*.png"))])
+        _write_video(rec_dir / f"{name}.mkv", imgs, "ffv1", "gray")
+        text = text.replace(f'frames = "{name}/*.png"', f'frames = "{name}.mkv"')
+    (rec_dir / "video.toml").write_text(text)
+    rec = load_recording(rec_dir / "video.toml")
+    assert isinstance(rec.frames[0], VideoFile) and rec.background(0) is None
+    a = track_recording(rec, frames=range(0, 6), prior=None, config=TrackConfig(read_workers=0))
+    b = track_recording(load_recording(rec_dir / "video.toml"), frames=range(0, 6), prior=None,
+                        config=TrackConfig(read_workers=1, segment_process=True))
+    assert np.array_equal(a.state, b.state) and b.n == 6

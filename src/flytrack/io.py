@@ -157,6 +157,9 @@ class FrameSource:
     path: Path
     shape: tuple[int, int]
     dtype: np.dtype
+    #: whether a forked child process may go on reading it (files opened per frame, memory
+    #: maps); a decoder with threads of its own is not
+    fork_safe: bool = True
 
     def __len__(self) -> int:
         raise NotImplementedError

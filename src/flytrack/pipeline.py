@@ -1,17 +1,19 @@
 """Frames read and segmented ahead of the tracker, in parallel with it.
 
 Segmentation keeps a history per camera, so it runs in frame order, in one place. Where
-the operating system can fork (Linux), that place is a child process: decoding and
-segmenting then share nothing with the tracker, not even Python's interpreter lock, and
-only each frame's small target masks come back. Elsewhere (or when a process cannot be
-started, as inside a daemonic worker) it is one thread beside the reader threads.
-Either way the targets, their order and the segmenters' history are those of segmenting
+the operating system can fork (Linux) and the frames' sources survive a fork (image
+files, memory maps; not a video decoder, whose threads do not), that place is a child
+process: decoding and segmenting then share nothing with the tracker, not even Python's
+interpreter lock, and only each frame's small target masks come back. Otherwise (and
+inside a daemonic worker, which cannot start one) it is one thread beside the reader
+threads. Either way the targets, their order and the segmenters' history are those of segmenting
 every frame in turn; only the speed differs.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import os
 import queue
 import sys
 import time
@@ -20,11 +22,12 @@ from concurrent.futures import ThreadPoolExecutor
 
 from .errors import RecordingError
 from .io import Recording, iter_frames
-from .register import RegisterConfig, prepare_targets
+from .register import RegisterConfig, finish_targets, prepare_targets, raw_targets
 
 __all__ = ["segmented_frames"]
 
 _AHEAD = 4
+_NICE = 10
 _PATIENCE_S = 300.0  # a frame that takes longer than this to read: the reader is stuck
 
 
@@ -34,12 +37,19 @@ def _segment(segs, imgs, rc: RegisterConfig):
 
 
 def _worker(rec, frames, segs, rc, read_workers, out) -> None:
-    """The child process: every frame's targets, in order, then the end (or the error)."""
+    """The child process: every frame's targets (compact, finished by the tracker), in
+    order, then the end (or the error)."""
+    try:
+        # behind the tracker for the processor: it has time to spare, the tracker has not
+        os.nice(_NICE)
+    except OSError:
+        pass
     try:
         for k, imgs in iter_frames(rec, frames, workers=read_workers):
             t = time.perf_counter()
-            targets = _segment(segs, imgs, rc)
-            out.put(("frame", k, targets, time.perf_counter() - t))
+            sg = [s(img) for s, img in zip(segs, imgs, strict=True)]
+            raws = raw_targets(sg, search_px=rc.search_px, search_fraction=rc.search_fraction)
+            out.put(("frame", k, raws, time.perf_counter() - t))
         out.put(("end",))
     except RecordingError as exc:
         out.put(("error", str(exc)))
@@ -70,9 +80,9 @@ def _in_process(rec, frames, segs, rc, read_workers, timing):
                 return
             if msg[0] == "error":
                 raise RecordingError(msg[1])
-            _, k, targets, seconds = msg
+            _, k, raws, seconds = msg
             timing["segment"] += seconds
-            yield k, targets
+            yield k, finish_targets(raws)
     finally:
         proc.kill()
         proc.join()
@@ -104,8 +114,10 @@ def _in_threads(rec, frames, segs, rc, read_workers, timing):
             raise failure
 
 
-def _can_fork() -> bool:
+def _can_fork(rec: Recording) -> bool:
     if not sys.platform.startswith("linux"):
+        return False
+    if not all(getattr(src, "fork_safe", False) for src in rec.frames):
         return False
     try:
         return not multiprocessing.current_process().daemon
@@ -130,7 +142,7 @@ def segmented_frames(rec: Recording, frames, segs, rc: RegisterConfig, *, read_w
             timing["segment"] += time.perf_counter() - t
             yield k, targets
         return
-    if process and _can_fork():
+    if process and _can_fork(rec):
         yield from _in_process(rec, frames, segs, rc, read_workers, timing)
     else:
         yield from _in_threads(rec, frames, segs, rc, read_workers, timing)

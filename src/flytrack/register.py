@@ -367,14 +367,23 @@ class FrameTargets(list):
     atlas = None
 
 
-def prepare_targets(segs: list[Segmentation], *, search_px: float,
-                    search_fraction: float = 0.12) -> list[_Target | None]:
-    """Float masks (with a margin for the search) of each camera's segmentation.
+@dataclass
+class RawTarget:
+    """One view's segmentation as the targets need it, compact (to pass between
+    processes): the search box ``box`` (x0, y0, x1, y1) in the image, the segmentation's
+    own box ``inner`` in it, the search length and the foreground and body masks of the
+    inner box as packed bits."""
 
-    The search length of a view is ``search_px`` or ``search_fraction`` of the fly's image
-    (the larger side of its foreground's box), whichever is longer: a wing's motion
-    between frames, in pixels, grows with the fly's size in the image.
-    """
+    box: tuple[int, int, int, int]
+    inner: tuple[int, int, int, int]
+    search: float
+    fg_bits: np.ndarray
+    body_bits: np.ndarray
+
+
+def raw_targets(segs: list[Segmentation], *, search_px: float,
+                search_fraction: float = 0.12) -> list[RawTarget | None]:
+    """The first half of :func:`prepare_targets`: boxes and search lengths, masks packed."""
     out = []
     for s in segs:
         if s.status in ("no_fly", "bad_frame") or not s.foreground.any():
@@ -389,17 +398,45 @@ def prepare_targets(segs: list[Segmentation], *, search_px: float,
         h, w = s.image_shape
         X0, Y0 = max(x0 - pad, 0), max(y0 - pad, 0)
         X1, Y1 = min(x1 + pad, w), min(y1 + pad, h)
+        out.append(RawTarget((X0, Y0, X1, Y1), (x0 - X0, y0 - Y0, x1 - X0, y1 - Y0), search,
+                             np.packbits(s.foreground, axis=None),
+                             np.packbits(s.body, axis=None)))
+    return out
+
+
+def finish_targets(raws: list[RawTarget | None]) -> FrameTargets:
+    """The second half of :func:`prepare_targets`: the float masks, blurred."""
+    out = []
+    for r in raws:
+        if r is None:
+            out.append(None)
+            continue
+        X0, Y0, X1, Y1 = r.box
+        x0, y0, x1, y1 = r.inner
+        n = (y1 - y0) * (x1 - x0)
         fg = np.zeros((Y1 - Y0, X1 - X0), np.float32)
         body = np.zeros_like(fg)
-        fg[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = s.foreground
-        body[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = s.body
+        fg[y0:y1, x0:x1] = np.unpackbits(r.fg_bits, count=n).reshape(y1 - y0, x1 - x0)
+        body[y0:y1, x0:x1] = np.unpackbits(r.body_bits, count=n).reshape(y1 - y0, x1 - x0)
         eroded = cv2.erode(body.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         # a light blur makes the binary masks' edges sub-pixel (their 0.5 level lies
         # between the last pixel in and the first out, whatever the edge's direction)
         fg = cv2.GaussianBlur(fg, (0, 0), 0.8)
         body = cv2.GaussianBlur(body, (0, 0), 0.8)
-        out.append(_Target(body, fg, eroded, (X0, Y0, X1, Y1), search))
+        out.append(_Target(body, fg, eroded, r.box, r.search))
     return FrameTargets(out)
+
+
+def prepare_targets(segs: list[Segmentation], *, search_px: float,
+                    search_fraction: float = 0.12) -> FrameTargets:
+    """Float masks (with a margin for the search) of each camera's segmentation.
+
+    The search length of a view is ``search_px`` or ``search_fraction`` of the fly's image
+    (the larger side of its foreground's box), whichever is longer: a wing's motion
+    between frames, in pixels, grows with the fly's size in the image.
+    """
+    return finish_targets(raw_targets(segs, search_px=search_px,
+                                      search_fraction=search_fraction))
 
 
 def frame_targets(rec, index: int, *, search_px: float = RegisterConfig.search_px,

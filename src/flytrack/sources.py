@@ -114,6 +114,8 @@ class MrawFile(FrameSource):
 class VideoFile(FrameSource):
     """A video file (PyAV), gray frames at native bit depth, exact random access."""
 
+    fork_safe = False  # FFmpeg's decoder threads do not survive a fork
+
     def __init__(self, path: str | Path, *, expected_frames: int | None = None):
         import av
 
