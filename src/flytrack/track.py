@@ -52,6 +52,7 @@ class TrackConfig:
     segment: SegmentConfig = field(default_factory=SegmentConfig)
     wing_hypotheses: int = 8
     init_iterations: int = 15
+    init_refit_iterations: int = 8
     hypothesis_deg: float = 4.0
     hypothesis_iterations: int = 2
     hypothesis_continue: bool = False
@@ -159,9 +160,12 @@ def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackCon
     if cfg.fit_shape:
         shape = fit_body_shape(shape, x, rec.cameras, targets, fit_length=False).shape
         # the pose again, with the animal's shape (the paper refines after fitting, too)
+        # and the wings' symmetry about the body (the paper's roll constraint) on it, for
+        # the roll that the clicked hinges only roughly give
         fitted = registration_model(shape)
+        final = replace(cfg.filter, iterations=cfg.init_refit_iterations, full_every=1)
         x = update(fitted, x, P0, lambda z: register(fitted, z, rec.cameras, targets,
-                                                     cfg.register), quick).x
+                                                     cfg.register), final).x
     return x, shape
 
 
