@@ -207,7 +207,10 @@ class Camera:
 
     def project(self, points_world: np.ndarray) -> np.ndarray:
         """Project world points (..., 3) to pixels (..., 2) (Eq. 12)."""
-        Xc = self.to_camera(points_world)
+        return self.project_camera(self.to_camera(points_world))
+
+    def project_camera(self, Xc: np.ndarray) -> np.ndarray:
+        """Project camera-frame points (..., 3) (from :meth:`to_camera`) to pixels."""
         x = Xc @ self.K.T
         with np.errstate(divide="ignore", invalid="ignore"):
             ideal = x[..., :2] / x[..., 2:3]

@@ -122,16 +122,14 @@ def _sigma_residuals(model: FlyModel, x: np.ndarray, S: np.ndarray, corr: Corres
 def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
            correspond: Callable[[np.ndarray], Correspondences], cfg: FilterConfig | None = None,
            refine: Callable[[np.ndarray, Correspondences], Correspondences] | None = None,
-           x_start: np.ndarray | None = None, corr_start: Correspondences | None = None,
-           first_iteration: int = 1) -> UpdateResult:
+           x_start: np.ndarray | None = None) -> UpdateResult:
     """Iterated SPKF measurement update of a predicted state.
 
     ``correspond(x)`` registers the model at state x and returns its correspondences;
     ``refine(x, corr)``, when given, searches the edges of the same model points again
     from x (cheap) and is used between full registrations (every ``full_every``-th
     iteration is a full one). ``x_start`` is the first iterate (default: the prediction),
-    for continuing an update; ``corr_start`` and ``first_iteration`` continue it where it
-    stopped (the correspondences it had, the iteration's place in the schedule).
+    for continuing an update.
     """
     cfg = cfg or FilterConfig()
     x_pred = _project(x_pred, model, cfg)
@@ -143,10 +141,8 @@ def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
     hist = []
     converged = False
     it = 0
-    if corr_start is not None:
-        corr = corr_start
     for it in range(1, cfg.iterations + 1):  # noqa: B007 (it is reported)
-        if refine is None or (it + first_iteration - 2) % cfg.full_every == 0 or not len(corr):
+        if refine is None or (it - 1) % cfg.full_every == 0 or not len(corr):
             corr = correspond(x)
         else:
             corr = refine(x, corr)

@@ -404,13 +404,19 @@ def slab_hulls(rings):
     pos = 0
     pts = np.empty((2 * n_v, 2), rings.dtype)
     hull = np.empty((4 * n_v + 1, 2), rings.dtype)
+    key = np.empty(2 * n_v, np.int64)
+    order = np.empty(2 * n_v, np.int64)
     for i in range(n_u - 1):
         pts[:n_v] = rings[i]
         pts[n_v:] = rings[i + 1]
-        key = np.empty(2 * n_v, np.int64)  # by x, then y
-        for j in range(2 * n_v):
+        for j in range(2 * n_v):  # by x, then y (insertion sort: a few dozen points)
             key[j] = (np.int64(pts[j, 0]) + (1 << 30)) * (1 << 32) + np.int64(pts[j, 1]) + (1 << 30)
-        order = np.argsort(key, kind="mergesort")
+            order[j] = j
+            t = j
+            while t > 0 and key[order[t - 1]] > key[j]:
+                order[t] = order[t - 1]
+                t -= 1
+            order[t] = j
         k = 0
         for sweep in range(2):  # lower hull, then upper hull
             base = k

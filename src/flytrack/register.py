@@ -220,7 +220,8 @@ def _over_body(atlas: _Atlas, px: np.ndarray, cam: np.ndarray) -> np.ndarray:
 @dataclass
 class _Candidates:
     """Model points to be matched: part ``group``, ``local`` point in the part's frame,
-    ``world`` point, camera ``cam``, projection ``start`` and outward ``normal`` (pixels)."""
+    ``world`` point, camera ``cam``, projection ``start`` and outward ``normal`` (pixels),
+    ``depth`` in that camera."""
 
     group: np.ndarray
     local: np.ndarray
@@ -228,6 +229,7 @@ class _Candidates:
     cam: np.ndarray
     start: np.ndarray
     normal: np.ndarray
+    depth: np.ndarray
 
     @staticmethod
     def concatenate(items: list) -> _Candidates | None:
@@ -265,12 +267,11 @@ def _match(cands: _Candidates | None, cameras: list[Camera], targets,
     start, nrm, off = cands.start[idx], cands.normal[idx], offset[idx]
     edge = start + off[:, None] * nrm
     ideal = edge.copy()
-    mm = np.empty(len(idx))
+    mm = cands.depth[idx] / np.array([c.K[0, 0] for c in cameras])[cam]
     for c in np.unique(cam):
-        sel = cam == c
         if cameras[c].dist:
+            sel = cam == c
             ideal[sel] = cameras[c].undistort(edge[sel])
-        mm[sel] = cameras[c].depth(cands.world[idx[sel]]) / cameras[c].K[0, 0]
     back = np.array([c.back_projection for c in cameras])
     n, m = pluecker_rays(ideal, cam, back, np.array([c.center for c in cameras]))
     return Correspondences(group=cands.group[idx], local=cands.local[idx], n=n, m=m,
@@ -288,14 +289,16 @@ def _rendered_candidates(model: FlyModel, geo: _PoseGeometry, cameras: list[Came
     world = np.concatenate([geo.world[g] for g in groups])
     sizes = [len(geo.local[g]) for g in groups]
     first = np.r_[0, np.cumsum(sizes)]
-    pxs, contours, signs, owner, point_start, point_count, boxes, block = ([] for _ in range(8))
+    pxs, depths, contours, signs, owner, point_start, point_count, boxes, block = (
+        [] for _ in range(9))
     for c, (cam, tgt) in enumerate(zip(cameras, targets, strict=True)):
         if tgt is None:
             continue
         Xc = cam.to_camera(world)
-        px = cam.project(world)
+        px = cam.project_camera(Xc)
         base = sum(len(p) for p in pxs)
         pxs.append(px)
+        depths.append(Xc[:, 2])
         for gi, g in enumerate(groups):
             sl = slice(first[gi], first[gi + 1])
             if np.any(Xc[sl, 2] <= 0):
@@ -349,7 +352,8 @@ def _rendered_candidates(model: FlyModel, geo: _PoseGeometry, cameras: list[Came
     # the index within the camera's points, for the local and world point
     within = idx - np.array([p0 - first[bk[1]] for bk, p0 in zip(block, point_start,
                                                                   strict=True)])[blk]
-    return _Candidates(group_of, local[within], world[within], cam_of, px_all[idx], normals)
+    return _Candidates(group_of, local[within], world[within], cam_of, px_all[idx], normals,
+                       np.concatenate(depths)[idx])
 
 
 @dataclass
@@ -485,10 +489,13 @@ def _research_candidates(model: FlyModel, pose: np.ndarray, cameras: list[Camera
         return None
     X = world_points(model, pose[None], corr.group, corr.local)[0]
     px = np.empty((len(corr), 2))
+    depth = np.empty(len(corr))
     for c in np.unique(corr.camera):
         sel = corr.camera == c
-        px[sel] = cameras[c].project(X[sel])
-    return _Candidates(corr.group, corr.local, X, corr.camera, px, corr.normal_px)
+        Xc = cameras[c].to_camera(X[sel])
+        px[sel] = cameras[c].project_camera(Xc)
+        depth[sel] = Xc[:, 2]
+    return _Candidates(corr.group, corr.local, X, corr.camera, px, corr.normal_px, depth)
 
 
 def research(model: FlyModel, pose: np.ndarray, cameras: list[Camera], targets,

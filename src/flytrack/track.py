@@ -55,7 +55,6 @@ class TrackConfig:
     init_refit_iterations: int = 8
     hypothesis_deg: float = 4.0
     hypothesis_iterations: int = 2
-    hypothesis_continue: bool = False
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
@@ -294,11 +293,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 b = update(model, cv, P_pred, correspond, short, refine)
                 start, mean = (a, x_pred) if _fit_cost(a) <= _fit_cost(b) else (b, cv)
                 rest = replace(fcfg, iterations=max(fcfg.iterations - short.iterations, 1))
-                more = {}
-                if cfg.hypothesis_continue:  # the winner's fit goes on where it stopped
-                    more = {"corr_start": start.corr, "first_iteration": short.iterations + 1}
-                upd = update(model, mean, P_pred, correspond, rest, refine, x_start=start.x,
-                             **more)
+                upd = update(model, mean, P_pred, correspond, rest, refine, x_start=start.x)
             else:
                 upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
             masks = None  # the final state's part masks, once rendered
