@@ -14,10 +14,26 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from flytrack.io import load_recording
 from flytrack.prior import default_database
 from flytrack.synth import SynthConfig, synthesize
 from flytrack.track import track_recording
+
+
+def machine_reference() -> float:
+    """Milliseconds for a fixed workload of small numpy operations (what the tracker's
+    glue is made of): this machine's speed at the time, to compare runs by."""
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(30, 3)), rng.normal(size=(3, 3))
+    best = np.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(20000):
+            np.linalg.norm(a @ b, axis=1).sum()
+        best = min(best, time.perf_counter() - t0)
+    return 1e3 * best
 
 
 def main() -> None:
@@ -39,6 +55,7 @@ def main() -> None:
             if best is None or dt < best[0]:
                 best = (dt, r)
     dt, r = best
+    ref = machine_reference()
     print(f"track: {r.n} frames, 3 cameras, 512 x 512 PNG: {dt:.1f} s, {r.n / dt:.1f} frames/s "
           f"(best of {args.repeats}); mean iterations {r.iterations.mean():.2f}")
     print(f"{'stage (tracker thread)':26s} {'ms/frame':>9s}")
@@ -47,6 +64,8 @@ def main() -> None:
         print(f"{k:26s} {1e3 * v / r.n:9.2f}")
     print(f"{'other':26s} {1e3 * (dt - sum(main.values())) / r.n:9.2f}")
     print(f"{'segment (own thread)':26s} {1e3 * r.timing['segment'] / r.n:9.2f}")
+    print(f"machine reference (small numpy operations): {ref:.0f} ms; the same code runs "
+          "proportionally slower when this is higher")
 
 
 if __name__ == "__main__":
