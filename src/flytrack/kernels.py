@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["best_window", "gate", "occluding_points", "occluding_points_blocks",
-           "pluecker_rays", "point_ray_residuals",
+           "pluecker_rays", "point_ray_residuals", "quat_matrices",
            "roll_symmetry_step", "search_edges", "slab_hulls"]
 
 
@@ -554,3 +554,17 @@ def occluding_points_blocks(pts, starts, signs, contour_block, point_start, poin
             m += 1
         c0 = c1
     return idx_out[:m], nrm_out[:m], blk_out[:m]
+
+
+@njit(cache=True, nogil=True)
+def quat_matrices(q):
+    """Rotation matrices (N, 3, 3) of scalar-last quaternions (N, 4), normalised first,
+    and False if one of them has no direction (zero or not finite)."""
+    n = q.shape[0]
+    out = np.empty((n, 3, 3))
+    for i in range(n):
+        s = np.sqrt(q[i, 0] ** 2 + q[i, 1] ** 2 + q[i, 2] ** 2 + q[i, 3] ** 2)
+        if not (s > 0.0 and s < np.inf):
+            return out, False
+        out[i] = _quat_matrix(q[i] / s)
+    return out, True

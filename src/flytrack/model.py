@@ -106,9 +106,15 @@ def rotations(q) -> Rotation:
 
 
 def rotation_matrices(q) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of scalar-last quaternions (..., 4) (Eq. 4)."""
+    """Rotation matrices (..., 3, 3) of scalar-last quaternions (..., 4) (Eq. 4), each
+    normalised first (compiled: the tracker asks for them thousands of times a frame)."""
+    from .kernels import quat_matrices
+
     q = np.asarray(q, dtype=float)
-    return rotations(q).as_matrix().reshape(q.shape[:-1] + (3, 3))
+    R, ok = quat_matrices(np.ascontiguousarray(q.reshape(-1, 4)))
+    if not ok:  # scipy's error (or NaN matrices) for quaternions without a direction
+        return rotations(q).as_matrix().reshape(q.shape[:-1] + (3, 3))
+    return R.reshape(q.shape[:-1] + (3, 3))
 
 
 # -- the shape ---------------------------------------------------------------------------------
