@@ -58,10 +58,10 @@ class WingCheck:
     masks: list  # the part masks (:func:`part_masks`) the check was made from
 
 
-def _render(model: FlyModel, x: np.ndarray, part: str, cam, box) -> np.ndarray:
+def _render(model: FlyModel, x: np.ndarray, part: str, cam, box, rings=None) -> np.ndarray:
     X0, Y0, X1, Y1 = box
     sil = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-    render_rings(model.world_rings(x, part), cam, sil, box=box,
+    render_rings(model.world_rings(x, part) if rings is None else rings, cam, sil, box=box,
                  closed_outline=model.parts[part].closed_outline, antialias=False)
     return sil > 0
 
@@ -69,7 +69,9 @@ def _render(model: FlyModel, x: np.ndarray, part: str, cam, box) -> np.ndarray:
 def part_masks(model: FlyModel, x: np.ndarray, cameras, targets, parts=PARTS) -> list:
     """Per view, each model part's silhouette at state x (bool over the target's box), or
     None where the view has no target. Rendered once, read by every check of a frame."""
-    return [None if t is None else {p: _render(model, x, p, cam, t.box) for p in parts}
+    rings = {p: model.world_rings(x, p) for p in parts}  # the same in every view
+    return [None if t is None else {p: _render(model, x, p, cam, t.box, rings[p])
+                                    for p in parts}
             for cam, t in zip(cameras, targets, strict=True)]
 
 
