@@ -64,9 +64,8 @@ def test_the_atlas_search_is_each_cameras_own_search(seed):
     start = box0 + rng.uniform(-0.3, 1.3, (n, 2)) * size  # in, near and off its tile
     ang = rng.uniform(0, 2 * np.pi, n)
     normal = np.column_stack([np.cos(ang), np.sin(ang)])
-    got = search_edges(atlas.image, atlas.origin[cam].astype(np.int64),
-                       atlas.size[cam].astype(np.int64), start - atlas.box[cam], normal,
-                       channel.astype(np.int64), np.full(n, 12.0), 1.0)
+    got = search_edges(atlas.image, atlas.origin[cam], atlas.size[cam], start - atlas.box[cam],
+                       normal, channel.astype(np.int64), np.full(n, 12.0), 1.0)
     for c in range(3):
         for ch in range(2):
             sel = (cam == c) & (channel == ch)

@@ -46,6 +46,13 @@ def _targets(rec, k):
     return frame_targets(rec, k, search_px=10.0)
 
 
+def _at_frame(rec_dir, k):
+    """A recording, the registration model, frame k's targets and its true state."""
+    rec = load_recording(rec_dir)
+    truth = read_pose_csv(rec_dir / "truth.csv")
+    return rec, registration_model(FlyShape()), _targets(rec, k), truth[k]
+
+
 def test_registration_at_the_true_pose_has_subpixel_residuals(clean_recording):
     rec = load_recording(clean_recording)
     truth = read_pose_csv(clean_recording / "truth.csv")
@@ -60,11 +67,7 @@ def test_registration_at_the_true_pose_has_subpixel_residuals(clean_recording):
 
 
 def test_update_converges_back_from_a_perturbed_pose(clean_recording):
-    rec = load_recording(clean_recording)
-    truth = read_pose_csv(clean_recording / "truth.csv")
-    model = registration_model(FlyShape())
-    targets = _targets(rec, 5)
-    x_true = truth[5]
+    rec, model, targets, x_true = _at_frame(clean_recording, 5)
     rng = np.random.default_rng(0)
     x0 = x_true.copy()
     x0[:3] += rng.normal(size=3) / np.sqrt(3) * 0.1  # 0.1 mm
@@ -301,11 +304,7 @@ def test_prior_matches_wings_whose_rotation_about_the_span_is_off():
 def test_a_lost_wing_is_detected_and_found_again(clean_recording):
     from flytrack.track import _recover_wings
 
-    rec = load_recording(clean_recording)
-    truth = read_pose_csv(clean_recording / "truth.csv")
-    model = registration_model(FlyShape())
-    targets = _targets(rec, 8)
-    x_true = truth[8]
+    rec, model, targets, x_true = _at_frame(clean_recording, 8)
     a = wing_angles(x_true[7:11], "left_wing")
     x_bad = x_true.copy()  # the left wing 70 deg off in stroke: locked onto nothing
     x_bad[7:11] = wing_quaternion(a[0] + np.deg2rad(70) * (1 if a[0] < 0 else -1), a[1],

@@ -83,7 +83,6 @@ class Camera:
     name: str = "cam"
     dist: tuple = ()
     dist_K: np.ndarray | None = None
-    _Kinv: np.ndarray = field(init=False, repr=False)
     _back: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -117,10 +116,7 @@ class Camera:
             object.__setattr__(self, attr, arr)
         object.__setattr__(self, "width", int(self.width))
         object.__setattr__(self, "height", int(self.height))
-        kinv = np.linalg.solve(K, np.eye(3))
-        kinv.setflags(write=False)
-        object.__setattr__(self, "_Kinv", kinv)
-        back = R.T @ kinv
+        back = R.T @ np.linalg.solve(K, np.eye(3))
         back.setflags(write=False)
         object.__setattr__(self, "_back", back)
         dist = tuple(float(v) for v in np.ravel(np.asarray(self.dist, dtype=float)))

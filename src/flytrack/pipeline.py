@@ -22,7 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 from .errors import RecordingError
 from .io import Recording, iter_frames
-from .register import RegisterConfig, finish_targets, prepare_targets, raw_targets
+from .register import RegisterConfig, finish_targets, raw_targets
 
 __all__ = ["segmented_frames"]
 
@@ -32,8 +32,11 @@ _PATIENCE_S = 300.0  # a frame that takes longer than this to read: the reader i
 
 
 def _segment(segs, imgs, rc: RegisterConfig):
+    """One frame's compact targets (:func:`raw_targets`) and the seconds it took."""
+    t = time.perf_counter()
     sg = [s(img) for s, img in zip(segs, imgs, strict=True)]
-    return prepare_targets(sg, search_px=rc.search_px, search_fraction=rc.search_fraction)
+    raws = raw_targets(sg, search_px=rc.search_px, search_fraction=rc.search_fraction)
+    return raws, time.perf_counter() - t
 
 
 def _worker(rec, frames, segs, rc, read_workers, out) -> None:
@@ -46,10 +49,7 @@ def _worker(rec, frames, segs, rc, read_workers, out) -> None:
         pass
     try:
         for k, imgs in iter_frames(rec, frames, workers=read_workers):
-            t = time.perf_counter()
-            sg = [s(img) for s, img in zip(segs, imgs, strict=True)]
-            raws = raw_targets(sg, search_px=rc.search_px, search_fraction=rc.search_fraction)
-            out.put(("frame", k, raws, time.perf_counter() - t))
+            out.put(("frame", k, *_segment(segs, imgs, rc)))
         out.put(("end",))
     except RecordingError as exc:
         out.put(("error", str(exc)))
@@ -91,10 +91,9 @@ def _in_process(rec, frames, segs, rc, read_workers, timing):
 
 def _in_threads(rec, frames, segs, rc, read_workers, timing):
     def segment(imgs):
-        t = time.perf_counter()
-        targets = _segment(segs, imgs, rc)
-        timing["segment"] += time.perf_counter() - t
-        return targets
+        raws, seconds = _segment(segs, imgs, rc)
+        timing["segment"] += seconds
+        return finish_targets(raws)
 
     with ThreadPoolExecutor(max_workers=1) as pool:
         pending = deque()
@@ -119,10 +118,7 @@ def _can_fork(rec: Recording) -> bool:
         return False
     if not all(getattr(src, "fork_safe", False) for src in rec.frames):
         return False
-    try:
-        return not multiprocessing.current_process().daemon
-    except Exception:  # noqa: BLE001
-        return False
+    return not multiprocessing.current_process().daemon
 
 
 def segmented_frames(rec: Recording, frames, segs, rc: RegisterConfig, *, read_workers: int,
@@ -137,10 +133,9 @@ def segmented_frames(rec: Recording, frames, segs, rc: RegisterConfig, *, read_w
     timing.setdefault("segment", 0.0)
     if read_workers <= 0:
         for k, imgs in iter_frames(rec, frames, workers=0):
-            t = time.perf_counter()
-            targets = _segment(segs, imgs, rc)
-            timing["segment"] += time.perf_counter() - t
-            yield k, targets
+            raws, seconds = _segment(segs, imgs, rc)
+            timing["segment"] += seconds
+            yield k, finish_targets(raws)
         return
     if process and _can_fork(rec):
         yield from _in_process(rec, frames, segs, rc, read_workers, timing)

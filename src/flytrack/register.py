@@ -157,9 +157,10 @@ class _Atlas:
     every camera and part are searched in one call.
 
     ``image`` (H, W, 2) float32: body and foreground masks (blurred); ``eroded`` (H, W)
-    bool: the eroded body; per camera ``origin`` (x, y) of its tile in the atlas, ``box``
-    (x0, y0) of its tile in its image and ``size`` (w, h). A search reads its own tile
-    only: beyond it the mask is 0, as beyond the camera's own mask.
+    bool: the eroded body; per camera (int) ``origin`` (x, y) of its tile in the atlas,
+    ``box`` (x0, y0) of its tile in its image and ``size`` (w, h), and its ``search``
+    length. A search reads its own tile only: beyond it the mask is 0, as beyond the
+    camera's own mask.
     """
 
     image: np.ndarray
@@ -167,13 +168,15 @@ class _Atlas:
     origin: np.ndarray
     box: np.ndarray
     size: np.ndarray
+    search: np.ndarray
 
     @staticmethod
     def build(targets) -> _Atlas:
         n = len(targets)
-        origin = np.zeros((n, 2))
-        box = np.zeros((n, 2))
-        size = np.zeros((n, 2))
+        origin = np.zeros((n, 2), np.int64)
+        box = np.zeros((n, 2), np.int64)
+        size = np.zeros((n, 2), np.int64)
+        search = np.zeros(n)
         x = 0
         for c, t in enumerate(targets):
             if t is None:
@@ -182,6 +185,7 @@ class _Atlas:
             origin[c] = (x, 0)
             box[c] = t.box[:2]
             size[c] = (w, h)
+            search[c] = t.search
             x += w + 1
         H = int(size[:, 1].max()) if n else 1
         image = np.zeros((H, max(x, 1), 2), np.float32)
@@ -189,11 +193,11 @@ class _Atlas:
         for c, t in enumerate(targets):
             if t is None:
                 continue
-            (ox, _), (w, h) = origin[c].astype(int), size[c].astype(int)
+            (ox, _), (w, h) = origin[c], size[c]
             image[:h, ox:ox + w, 0] = t.body
             image[:h, ox:ox + w, 1] = t.fg
             eroded[:h, ox:ox + w] = t.body_bool
-        return _Atlas(image, eroded, origin, box, size)
+        return _Atlas(image, eroded, origin, box, size, search)
 
 
 def _atlas(targets) -> _Atlas:
@@ -208,11 +212,10 @@ def _atlas(targets) -> _Atlas:
 
 def _over_body(atlas: _Atlas, px: np.ndarray, cam: np.ndarray) -> np.ndarray:
     """True where pixels (K, 2) of camera ``cam`` fall on the eroded body of that view."""
-    q = np.round(px - atlas.box[cam]).astype(int)
-    size = atlas.size[cam].astype(int)
-    inb = np.all((q >= 0) & (q < size), axis=1)
+    q = np.round(px - atlas.box[cam]).astype(np.int64)
+    inb = np.all((q >= 0) & (q < atlas.size[cam]), axis=1)
     out = np.zeros(len(q), bool)
-    a = q[inb] + atlas.origin[cam[inb]].astype(int)
+    a = q[inb] + atlas.origin[cam[inb]]
     out[inb] = atlas.eroded[a[:, 1], a[:, 0]]
     return out
 
@@ -249,11 +252,9 @@ def _match(cands: _Candidates | None, cameras: list[Camera], targets,
         return Correspondences.empty()
     atlas = _atlas(targets)
     wing = cands.group != GROUP_INDEX["body"]
-    search = np.array([t.search if t is not None else 0.0 for t in targets])[cands.cam]
-    offset = search_edges(atlas.image, atlas.origin[cands.cam].astype(np.int64),
-                          atlas.size[cands.cam].astype(np.int64),
+    offset = search_edges(atlas.image, atlas.origin[cands.cam], atlas.size[cands.cam],
                           cands.start - atlas.box[cands.cam], cands.normal,
-                          wing.astype(np.int64), search, float(cfg.step_px))
+                          wing.astype(np.int64), atlas.search[cands.cam], float(cfg.step_px))
     good = np.isfinite(offset)
     if wing.any():
         good[wing] &= ~_over_body(atlas, cands.start[wing], cands.cam[wing])
