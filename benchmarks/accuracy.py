@@ -1,9 +1,11 @@
 """Tracking accuracy on synthetic recordings with known truth (the paper's Fig. 11 check).
 
 Run: python benchmarks/accuracy.py [--frames 300] [--seeds 9401 9402 ...] [--no-prior]
+                                   [--auto-init]
 
 Each recording: 3 cameras, 512 x 512, 6000 frames/s, default noise, motion blur and
-defocus; tracked from its noisy init_points.csv; r.m.s. errors against truth.csv by
+defocus; tracked from its noisy init_points.csv (with ``--auto-init``: from the first
+frame's masks alone, the points unused); r.m.s. errors against truth.csv by
 flytrack.evaluate (the code path of ``flytrack demo``). Angle of attack is scored from the
 first downstroke, mid-stroke. The seeds below were used by no test and for no tuning.
 """
@@ -21,7 +23,7 @@ from flytrack.evaluate import QUANTITIES, evaluate_against_truth
 from flytrack.io import load_recording
 from flytrack.prior import default_database
 from flytrack.synth import SynthConfig, synthesize
-from flytrack.track import track_recording
+from flytrack.track import TrackConfig, track_recording
 from flytrack.track_output import write_track
 
 LIMITS = {"voluntary": {"position_pct_bl": 2, "roll": 3, "pitch": 2, "yaw": 2, "stroke": 2,
@@ -29,12 +31,13 @@ LIMITS = {"voluntary": {"position_pct_bl": 2, "roll": 3, "pitch": 2, "yaw": 2, "
           "escape": {"stroke": 4}}
 
 
-def run(scenario: str, seed: int, frames: int, prior, tmp: Path) -> dict:
+def run(scenario: str, seed: int, frames: int, prior, tmp: Path, auto_init: bool = False
+        ) -> dict:
     rec_dir = tmp / f"{scenario}_{seed}"
     synthesize(rec_dir, SynthConfig(scenario=scenario, frames=frames, seed=seed))
     rec = load_recording(rec_dir)
     t0 = time.perf_counter()
-    result = track_recording(rec, prior=prior)
+    result = track_recording(rec, prior=prior, config=TrackConfig(auto_init=auto_init))
     dt = time.perf_counter() - t0
     write_track(result, rec_dir / "track", up=rec.up)
     res = evaluate_against_truth(rec_dir / "track", rec_dir / "truth.csv")
@@ -49,10 +52,13 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[9401, 9402, 9403])
     ap.add_argument("--scenarios", nargs="+", default=["voluntary", "escape"])
     ap.add_argument("--no-prior", action="store_true", help="constant velocity only")
+    ap.add_argument("--auto-init", action="store_true",
+                    help="initialize from the masks alone, not from the init points")
     args = ap.parse_args()
     prior = None if args.no_prior else default_database()
     print(f"tracking accuracy: {args.frames} frames, 3 cameras, 512 x 512, seeds {args.seeds}, "
-          f"prior {'none' if prior is None else 'default database'}")
+          f"prior {'none' if prior is None else 'default database'}, initialized "
+          f"{'automatically' if args.auto_init else 'from the init points'}")
     cols = QUANTITIES + ("worst_wing_deg",)
     print(f"{'scenario':10s} {'seed':>5s} " + " ".join(f"{c[:9]:>9s}" for c in cols)
           + f" {'ok':>4s} {'fps':>5s}")
@@ -60,7 +66,7 @@ def main() -> None:
         for scenario in args.scenarios:
             rows = []
             for seed in args.seeds:
-                r = run(scenario, seed, args.frames, prior, Path(tmp))
+                r = run(scenario, seed, args.frames, prior, Path(tmp), args.auto_init)
                 rows.append(r)
                 print(f"{scenario:10s} {seed:5d} " + " ".join(f"{r[c]:9.2f}" for c in cols)
                       + f" {r['ok_frames']:4d} {r['fps']:5.1f}", flush=True)

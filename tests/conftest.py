@@ -3,7 +3,7 @@
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
-    "flytrack", derandomize=True, deadline=None, max_examples=60,
+    "flytrack", derandomize=True, database=None, deadline=None, max_examples=60,
     suppress_health_check=[HealthCheck.too_slow],
 )
 settings.load_profile("flytrack")

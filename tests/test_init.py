@@ -76,3 +76,64 @@ def test_body_axis_and_automatic_start_on_an_upside_down_fly(tmp_path):
     for s in (slice(7, 11), slice(11, 15)):
         w = Rotation.from_quat(found.state[s]).inv() * Rotation.from_quat(truth[s])
         assert np.degrees(w.magnitude()) < 15
+
+
+def test_filled_polygons_match_opencv_but_for_edge_pixels():
+    """The compiled fill (pixel centres inside) against OpenCV's (every pixel an edge
+    touches): inside, the same; only pixels next to the outline may differ."""
+    import cv2
+
+    from flytrack.kernels import fill_polygons
+
+    rng = np.random.default_rng(5)
+    t = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    polys = []
+    for _ in range(20):  # star-shaped (non-convex) polygons at random places and sizes
+        r = rng.uniform(4, 14) * (1 + 0.4 * rng.uniform(-1, 1, t.size))
+        c = rng.uniform(10, 30, 2)
+        polys.append(np.column_stack([c[0] + r * np.cos(t), c[1] + r * np.sin(t)]))
+    polys = np.array(polys)
+    polys[3, 5] = np.nan  # a polygon with a non-finite vertex is left empty
+    got = fill_polygons(polys, 40, 44).reshape(-1, 40, 44)
+    assert not got[3].any()
+    for i in (0, 1, 2, *range(4, 20)):
+        ref = np.zeros((40, 44), np.uint8)
+        cv2.fillPoly(ref, [np.round(polys[i] * 16).astype(np.int32)], 1, cv2.LINE_8, 4)
+        edge = cv2.polylines(np.zeros_like(ref), [np.round(polys[i] * 16).astype(np.int32)],
+                             True, 1, 1, cv2.LINE_8, 4)
+        edge = cv2.dilate(edge, np.ones((3, 3), np.uint8)) > 0
+        diff = (got[i] > 0) != (ref > 0)
+        assert not (diff & ~edge).any()
+        assert got[i].sum() > 0.6 * ref.sum()
+
+
+def test_a_wing_through_the_body_or_turned_over_is_not_tried():
+    from flytrack.autoinit import _leading_edge_up, wing_inside_body
+    from flytrack.kinematics import wing_quaternion
+    from flytrack.model import FlyModel
+
+    model = FlyModel(FlyShape(), n_u=16, n_v=12, n_wing=24)
+    # spread out sideways, and folded back over the back: out of the body
+    out = wing_quaternion(np.deg2rad([0.0, -80.0]), np.deg2rad([0.0, 10.0]),
+                          np.deg2rad([45.0, 80.0]), "right_wing")
+    assert np.all(wing_inside_body(model, out, "right_wing") == 0)
+    # pointing from its hinge back along the abdomen, inside it: through the body
+    from flytrack.init import _wing_rotation
+
+    through = _wing_rotation(np.array([-1.0, -0.12, 0.15]), "right_wing")
+    assert wing_inside_body(model, through[None], "right_wing")[0] > 0.1
+    psi = np.deg2rad([45.0, 135.0, 200.0, -90.0, -120.0])
+    q = wing_quaternion(np.zeros(5), np.zeros(5), psi, "left_wing")
+    assert _leading_edge_up(q, "left_wing", 30.0).tolist() == [True, True, True, False,
+                                                               False]
+
+
+def test_the_wings_size_is_fitted_to_the_foreground(tmp_path):
+    from flytrack.shape_fit import fit_wing_scale, scale_wings
+
+    rec, targets, truth, true_shape = _first_frame(tmp_path, seed=152, noise=0.004)
+    start = scale_wings(true_shape, 0.8)
+    fit = fit_wing_scale(start, truth, rec.cameras, targets)
+    assert fit.iou_after > fit.iou_before
+    assert fit.shape.wing_length == pytest.approx(true_shape.wing_length, rel=0.05)
+    assert fit.shape.length == start.length  # the body as it was

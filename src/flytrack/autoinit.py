@@ -1,4 +1,5 @@
-"""Automatic initialization: the first frame's pose from the masks alone (past the paper).
+"""Automatic initialization: the first frame's pose and shape from the masks alone (past
+the paper).
 
 1. Body centre and axis: in every view the body mask's centroid and principal axis (image
    moments of its largest blob). The centroids' rays meet near the body's centre
@@ -6,18 +7,36 @@
    plane that holds the 3D axis, so the axis is the direction most orthogonal to all the
    planes' normals (the smallest singular vector, views weighted by how elongated the body
    looks in them). The body length comes from the views' apparent lengths.
-2. What silhouettes cannot tell directly (head or tail first, roll, upside down) is
-   resolved by hypotheses: both directions of the axis times ``rolls`` rolls about it,
-   each scored by the overlap of the model's body and head with the body masks.
-3. For the best body hypotheses, each wing is placed by the best-overlapping of a grid of
-   stroke positions and rotations about the span (as when a lost wing is searched for),
-   then the whole pose is refined by filter updates; the hypothesis that fits best wins.
-4. The result is judged: a silhouette overlap below ``min_iou`` or a mean edge residual
-   above ``max_residual_px`` is a failure, reported with its numbers, never a silent start.
+2. The body's shape (length, width profile, head) is fitted to the body masks once for
+   each way the axis may point: the body's silhouettes hardly tell roll or head from tail,
+   but a shape fitted the wrong way round fits the wings' evidence worse.
+3. What silhouettes cannot tell directly (head or tail first, roll, upside down) is
+   resolved by hypotheses: both directions of the axis times ``rolls`` rolls about it.
+   For each, both wings are placed on a grid of stroke positions, deviations and
+   rotations about the span, chosen in turn against each other by the whole model's
+   silhouette overlap with the foreground; a wing pose whose blade passes through the body
+   is not the animal's and is never tried. Hypotheses are ranked by that overlap.
+4. The best ``keep_bodies``: each gets its own wings' size (one factor, fitted to the
+   foreground), its wings placed again on a finer grid, and a short fit by filter updates
+   (registration); the one whose silhouettes overlap the foreground most wins.
+5. The winner's body shape is fitted again at its pose, its wings' size too, and the pose
+   refined with the roll constraint on. The rotation of a wing about its span is the
+   least determined angle (a wing held over the back is half hidden by the body), so the
+   fit is restarted with each wing mirrored onto the other side and with both wings turned
+   by +-``hop_deg``; a mirror-image pair is preferred unless a free pair overlaps the
+   foreground clearly better (``symmetric_margin``), as a fly at rest holds its wings
+   symmetrically.
+6. When another body hypothesis came close (within ``ambiguity_margin`` of the winner's
+   overlap) it is finished the same way; if the two then still fit about equally well
+   (within ``tie_margin``), the start is ambiguous and reported.
+7. The result is judged: a silhouette overlap below ``min_iou``, a mean edge residual above
+   ``max_residual_px`` or a wing mostly off the foreground is a failure, reported with its
+   numbers, never a silent start.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, replace
 
 import cv2
@@ -27,32 +46,74 @@ from scipy.spatial.transform import Rotation
 from .camera import triangulate
 from .errors import RecordingError
 from .filter import FilterConfig, update
-from .model import FlyModel, FlyShape, make_state
-from .recover import (
-    RecoverConfig,
-    check_wings,
-    mean_iou,
-    part_masks,
-    score_hypotheses,
-    silhouette_iou,
-    wing_hypotheses,
-)
+from .kernels import fill_polygons
+from .kinematics import wing_angles, wing_quaternion
+from .model import FlyModel, FlyShape, make_state, rotation_matrices
+from .recover import check_wings, mean_iou, part_masks, silhouette_iou
 from .register import register
-from .shape_fit import fit_body_shape
+from .render import render_rings
+from .shape_fit import fit_body_shape, fit_wing_scale
 
 __all__ = ["AutoInitConfig", "AutoInitResult", "auto_initialize", "body_axis"]
+
+log = logging.getLogger(__name__)
+
+_WING = {"left_wing": slice(7, 11), "right_wing": slice(11, 15)}
 
 
 @dataclass(frozen=True)
 class AutoInitConfig:
+    """Options of the automatic initialization (the steps are the module's)."""
+
+    # 2-3: body hypotheses, and the body's shape fitted for each way the axis may point
     rolls: int = 12
-    keep_bodies: int = 8
+    fit_shape: bool = True  # body shape and wings' size fitted (else the default, scaled)
+    direction_evaluations: int = 60
+    # the wings placed on each: a grid over stroke position (-max..max), deviation and
+    # rotation about the span (``rotations`` equal steps over 0-180 deg), scored where the
+    # fly's reach is ``placement_px`` pixels across, chosen in turn for ``placement_rounds``
+    strokes: int = 13
+    max_stroke_deg: float = 95.0
+    deviations_deg: tuple = (-20.0, 0.0, 20.0)
+    rotations: int = 6
+    placement_rounds: int = 3
+    placement_px: float = 40.0
+    # what the animal cannot do: a blade inside the body (fraction of it), or a wing turned
+    # over (rotation about the span outside -out..180+out deg)
+    max_inside: float = 0.02
+    max_rotation_out_deg: float = 30.0
+    # 4: the best few, each with its wings placed again on a finer grid, then polished (a
+    # local grid about the pose, at full resolution up to ``polish_px``) and fitted
+    keep_bodies: int = 4
+    fine_rotations: int = 9
+    fine_placement_px: float = 80.0
+    polish: int = 1
+    local_stroke_deg: tuple = (-8.0, 0.0, 8.0)
+    local_deviation_deg: tuple = (-8.0, 0.0, 8.0)
+    local_rotation_deg: tuple = (-30.0, -15.0, 0.0, 15.0, 30.0)
+    polish_px: float = 240.0
     refine_iterations: int = 6
+    # 5: the winner finished: its body shape refitted, a longer fit, restarts
+    refit_body: bool = True
+    shape_evaluations: int = 150
     final_iterations: int = 12
+    restart_iterations: int = 6
+    restart_rounds: int = 2
+    hop_deg: float = 35.0
+    # the overlap a pair of wings that are not mirror images (some angle more than
+    # ``symmetric_deg`` apart) must gain over a pair that are
+    symmetric_margin: float = 0.01
+    symmetric_deg: float = 15.0
+    # 6: a runner-up whose body is more than ``distinct_body_deg`` from the winner's and
+    # whose overlap is within ``ambiguity_margin`` of the winner's finished one is finished
+    # too; closer than ``tie_margin`` after that, the start is reported as ambiguous
+    distinct_body_deg: float = 30.0
+    ambiguity_margin: float = 0.06
+    tie_margin: float = 0.01
+    # 7: the result's judgement
     min_iou: float = 0.7
     max_residual_px: float = 2.0
     min_wing_precision: float = 0.7
-    fit_shape: bool = True
 
 
 @dataclass
@@ -140,79 +201,398 @@ def _body_frames(axis: np.ndarray, n_rolls: int) -> np.ndarray:
     return np.array(out)
 
 
-def _place_wings(coarse: FlyModel, x: np.ndarray, cameras, targets, rc: RecoverConfig, *,
-                 keep_current: bool = False) -> np.ndarray:
-    """x with each wing at its best-overlapping hypothesis (the current one among them if
-    ``keep_current``), left wing first, the right then placed against it."""
-    for side in ("left_wing", "right_wing"):
-        check = check_wings(part_masks(coarse, x, cameras, targets), targets)
-        hyp = wing_hypotheses(x, side, rc)
-        if keep_current:
-            hyp = np.concatenate([x[None], hyp])
-        x = hyp[int(np.argmax(score_hypotheses(coarse, hyp, side, cameras, targets, check)))]
-    return x
+def _angle_grid(side: str, theta, phi, psi) -> np.ndarray:
+    """Wing -> body quaternions (H, 4) of every combination of stroke position, deviation
+    and rotation about the span (rad)."""
+    T, F, S = np.meshgrid(theta, phi, psi, indexing="ij")
+    return wing_quaternion(T.ravel(), F.ravel(), S.ravel(), side)
+
+
+def _global_quats(cfg: AutoInitConfig, rotations: int) -> dict:
+    """The wings anywhere: strokes over +-``max_stroke_deg``, ``rotations`` rotations in
+    equal steps over 0-180 deg."""
+    return {s: _angle_grid(s, np.deg2rad(np.linspace(-cfg.max_stroke_deg, cfg.max_stroke_deg,
+                                                      cfg.strokes)),
+                           np.deg2rad(np.asarray(cfg.deviations_deg, float)),
+                           np.deg2rad(np.arange(rotations) * 180.0 / rotations))
+            for s in _WING}
+
+
+def _local_quats(x: np.ndarray, cfg: AutoInitConfig) -> dict:
+    """Each wing near where it is in x: its angles plus the ``local_*_deg`` offsets (its
+    current rotation first)."""
+    d = [np.deg2rad(np.asarray(v, float)) for v in (cfg.local_stroke_deg,
+                                                      cfg.local_deviation_deg,
+                                                      cfg.local_rotation_deg)]
+    out = {}
+    for s, sl in _WING.items():
+        theta, phi, psi = wing_angles(x[sl], s)
+        out[s] = np.concatenate([x[None, sl], _angle_grid(s, theta + d[0], phi + d[1],
+                                                          psi + d[2])])
+    return out
+
+
+def _wing_samples(model: FlyModel, side: str) -> np.ndarray:
+    """Points (P, 3) over a wing's blade in its frame, away from the hinge: the outline
+    shrunk towards its centroid in steps (the wing is planar; its outline alone would miss
+    a blade through the body), without the third of the span nearest the hinge (which sits
+    on the thorax, and inside a body fitted a little wider than the model's)."""
+    ring = model.parts[side].rings[0]
+    c = ring.mean(axis=0)
+    pts = np.concatenate([c + k * (ring - c) for k in (0.0, 0.35, 0.7, 1.0)])
+    span = np.abs(pts[:, 1])
+    return pts[span > span.max() / 3.0]
+
+
+def wing_inside_body(model: FlyModel, q_wing: np.ndarray, side: str, *,
+                     shrink: float = 0.85) -> np.ndarray:
+    """Fraction (H,) of wing ``side``'s blade inside the body at each wing -> body
+    quaternion (H, 4).
+
+    A wing cannot pass through the body: a pose with its blade inside is not the animal.
+    The body is taken as its rings' elliptical cross-sections, ``shrink`` times their size
+    (a wing folded against the body may touch it)."""
+    rings = model.parts["body"].rings  # (n_u, n_v, 3) in the body frame
+    c = rings.mean(axis=1)
+    order = np.argsort(c[:, 0])
+    xs, cz = c[order, 0], c[order, 2]
+    a = np.abs(rings[..., 1] - c[:, None, 1]).max(axis=1)[order] * shrink
+    b = np.abs(rings[..., 2] - c[:, None, 2]).max(axis=1)[order] * shrink
+    Rw = rotation_matrices(q_wing)  # (H, 3, 3)
+    pb = _wing_samples(model, side) @ np.swapaxes(Rw, -1, -2) + model.hinges[side]  # (H, P, 3)
+    px = pb[..., 0]
+    aa = np.interp(px, xs, a, left=0.0, right=0.0)
+    bb = np.interp(px, xs, b, left=0.0, right=0.0)
+    z = pb[..., 2] - np.interp(px, xs, cz)
+    inside = (aa > 0) & (bb > 0) & (pb[..., 1] ** 2 * bb ** 2 + z ** 2 * aa ** 2
+                                     < (aa * bb) ** 2)
+    return inside.mean(axis=1)
+
+
+def _leading_edge_up(q: np.ndarray, side: str, out_deg: float) -> np.ndarray:
+    """Whether each wing rotation (..., 4) has its leading edge on the dorsal side of the
+    stroke plane (the rotation about the span within -out..180+out deg). A flapping wing's
+    leading edge leads, tilted up on the downstroke and on the upstroke alike, so it stays
+    there; a wing turned over (the ventral surface up) is not a pose the animal takes."""
+    psi = np.rad2deg(wing_angles(q, side)[..., 2])
+    return (psi >= -out_deg) | (psi <= -180.0 + out_deg)
+
+
+def _plausible(model: FlyModel, x: np.ndarray, cfg: AutoInitConfig) -> bool:
+    """Whether both wings of state x are as the animal can hold them: the blade out of the
+    body and the leading edge up."""
+    return all(bool(_leading_edge_up(x[sl], s, cfg.max_rotation_out_deg))
+               and float(wing_inside_body(model, x[None, sl], s)[0]) <= cfg.max_inside
+               for s, sl in _WING.items())
+
+
+class _Grid:
+    """Wing poses to try, per side: quaternions (H, 4), the outlines in the body frame
+    (H, n, 3) and which poses keep the blade out of the body (at least one per side)."""
+
+    def __init__(self, model: FlyModel, quats: dict, cfg: AutoInitConfig):
+        self.q, self.outline, self.allowed = quats, {}, {}
+        for s, q in quats.items():
+            Rw = rotation_matrices(q)
+            self.outline[s] = (model.parts[s].rings[0] @ np.swapaxes(Rw, -1, -2)
+                               + model.hinges[s])
+            inside = wing_inside_body(model, q, s)
+            ok = (inside <= cfg.max_inside) & _leading_edge_up(q, s, cfg.max_rotation_out_deg)
+            if not ok.any():  # the least bad rather than none
+                ok[int(np.argmin(inside))] = True
+            self.allowed[s] = ok
+
+
+def _downsample(mask: np.ndarray, f: int) -> np.ndarray:
+    """A bool mask at 1/f resolution (a pixel set where over half of its block is)."""
+    if f == 1:
+        return mask
+    h, w = mask.shape
+    pad = np.zeros((-(-h // f) * f, -(-w // f) * f), np.float32)
+    pad[:h, :w] = mask
+    return cv2.resize(pad, (pad.shape[1] // f, pad.shape[0] // f),
+                      interpolation=cv2.INTER_AREA) > 0.5
+
+
+class _View:
+    """One camera's part of a wing placement: the fly's region (every hypothesis' reach)
+    at a reduced resolution, its foreground, the body's silhouette and every wing
+    hypothesis' silhouette as float32 rows (H, pixels)."""
+
+    def __init__(self, coarse: FlyModel, x: np.ndarray, grid: _Grid, cam, t, placement_px):
+        Rb = rotation_matrices(x[3:7])
+        outlines = {s: cam.project(o @ Rb.T + x[:3]) for s, o in grid.outline.items()}
+        body_rings = {p: coarse.world_rings(x, p) for p in ("body", "head")}
+        pts = np.concatenate([o.reshape(-1, 2) for o in outlines.values()]
+                             + [cam.project(r).reshape(-1, 2) for r in body_rings.values()])
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        X0, Y0, X1, Y1 = t.box
+        if len(pts) == 0:  # nothing projects (the fly behind the camera): the whole box
+            pts = np.array([[X0, Y0], [X1, Y1]], float)
+        x0 = int(np.clip(np.floor(pts[:, 0].min()) - 2, X0, X1))
+        y0 = int(np.clip(np.floor(pts[:, 1].min()) - 2, Y0, Y1))
+        x1 = int(np.clip(np.ceil(pts[:, 0].max()) + 3, x0, X1))
+        y1 = int(np.clip(np.ceil(pts[:, 1].max()) + 3, y0, Y1))
+        f = max(1, int(round(max(x1 - x0, y1 - y0) / placement_px)))
+        crop = (x0, y0, x1, y1)
+        body = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        for r in body_rings.values():
+            render_rings(r, cam, body, box=crop, antialias=False)
+        fg = t.fg > 0.5
+        inner = fg[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0]
+        self.body = _downsample(body > 0, f).ravel()
+        self.fg = _downsample(inner, f).ravel()
+        # the foreground outside the fly's reach: in every union, at this resolution
+        self.fg_outside = (np.count_nonzero(fg) - np.count_nonzero(inner)) / f ** 2
+        h, w = -(-(y1 - y0) // f), -(-(x1 - x0) // f)
+        self.stack = {s: fill_polygons(np.ascontiguousarray((o - (x0, y0) + 0.5) / f - 0.5),
+                                       h, w) for s, o in outlines.items()}
+
+    def iou(self, side: str, covered: np.ndarray) -> np.ndarray:
+        """IoU with the foreground of (covered | wing) for every hypothesis of ``side``."""
+        free = ~covered
+        w = np.column_stack([self.fg & free, ~self.fg & free]).astype(np.float32)
+        gain = self.stack[side] @ w  # (H, 2): new pixels on and off the foreground
+        inter = np.count_nonzero(covered & self.fg) + gain[:, 0]
+        union = np.count_nonzero(covered | self.fg) + self.fg_outside + gain[:, 1]
+        return inter / np.maximum(union, 1.0)
+
+
+def _place_wings(coarse: FlyModel, x: np.ndarray, cameras, targets, grid: _Grid,
+                 cfg: AutoInitConfig, placement_px: float) -> tuple[np.ndarray, float]:
+    """x with both wings where the whole model's silhouettes overlap the foreground best,
+    and that overlap (the views' mean IoU, at the placement's resolution).
+
+    Each wing tries every pose of the grid that keeps its blade out of the body
+    (:func:`wing_inside_body`); the two are chosen in turn, each against the other's
+    choice, until neither changes. The score is the model's silhouette IoU with the
+    foreground, so a wing hidden behind the body costs nothing and one off the fly costs
+    what it covers. Views are scored at a resolution where the fly's reach is about
+    ``placement_px`` pixels across.
+    """
+    views = [_View(coarse, x, grid, cam, t, placement_px)
+             for cam, t in zip(cameras, targets, strict=True) if t is not None]
+    choice = {"left_wing": -1, "right_wing": -1}  # -1: not placed yet
+    score = 0.0
+    for _ in range(cfg.placement_rounds):
+        before = dict(choice)
+        for side, other in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
+            total = np.zeros(len(grid.q[side]))
+            for v in views:
+                covered = v.body.copy()
+                if choice[other] >= 0:
+                    covered |= v.stack[other][choice[other]] > 0
+                total += v.iou(side, covered)
+            total[~grid.allowed[side]] = -np.inf
+            choice[side] = int(np.argmax(total))
+            score = float(total[choice[side]]) / max(len(views), 1)
+        if choice == before:
+            break
+    out = x.copy()
+    for side, sl in _WING.items():
+        out[sl] = grid.q[side][choice[side]]
+    return out, score
+
+
+def _polish(coarse: FlyModel, x: np.ndarray, cameras, targets, cfg: AutoInitConfig
+            ) -> np.ndarray:
+    """x with its wings moved to the best of the poses near them (full resolution)."""
+    grid = _Grid(coarse, _local_quats(x, cfg), cfg)
+    return _place_wings(coarse, x, cameras, targets, grid, cfg, cfg.polish_px)[0]
+
+
+def _symmetric(x: np.ndarray, max_deg: float) -> bool:
+    """Whether the two wings are mirror images (stroke position, deviation and rotation
+    each within ``max_deg``)."""
+    d = wing_angles(x[_WING["left_wing"]], "left_wing") - wing_angles(x[_WING["right_wing"]],
+                                                                      "right_wing")
+    d = (d + np.pi) % (2 * np.pi) - np.pi
+    return bool(np.all(np.abs(d) <= np.deg2rad(max_deg)))
+
+
+def _models(shape: FlyShape) -> tuple[FlyModel, FlyModel]:
+    """The coarse model hypotheses are placed with, and the one registration refines."""
+    from .init import registration_model
+
+    return FlyModel(shape, n_u=16, n_v=12, n_wing=24), registration_model(shape)
+
+
+class _Search:
+    """The frame's views and the fits that every stage of the search shares."""
+
+    def __init__(self, cameras, targets, cfg: AutoInitConfig, fcfg: FilterConfig,
+                 register_cfg):
+        self.cameras, self.targets, self.cfg, self.register_cfg = cameras, targets, cfg, \
+            register_cfg
+        self.fcfg = fcfg
+        self.final = replace(fcfg, iterations=cfg.final_iterations, roll_constraint=True)
+        self.P0 = np.diag(np.r_[np.full(3, 0.1), np.full(4, 0.1), np.full(8, 0.3)] ** 2)
+
+    def fit(self, model: FlyModel, x: np.ndarray, fcfg: FilterConfig):
+        return update(model, x, self.P0, lambda y: register(model, y, self.cameras,
+                                                             self.targets, self.register_cfg),
+                      fcfg)
+
+    def judge(self, model: FlyModel, x: np.ndarray):
+        """Silhouette overlap with the foreground, and how well each wing lies on it."""
+        masks = part_masks(model, x, self.cameras, self.targets)
+        return (mean_iou(silhouette_iou(masks, self.targets)),
+                check_wings(masks, self.targets).precision)
+
+    def place(self, shape: FlyShape, x: np.ndarray, rotations: int, placement_px: float):
+        coarse = FlyModel(shape, n_u=16, n_v=12, n_wing=24)
+        grid = _Grid(coarse, _global_quats(self.cfg, rotations), self.cfg)
+        return _place_wings(coarse, x, self.cameras, self.targets, grid, self.cfg,
+                            placement_px)
+
+    def candidate(self, shape: FlyShape, x: np.ndarray):
+        """A ranked body hypothesis refined: (overlap, fit, shape)."""
+        cfg = self.cfg
+        if cfg.fit_shape:  # the wings' size where they were placed, then placed again
+            shape = fit_wing_scale(shape, x, self.cameras, self.targets).shape
+            x, _ = self.place(shape, x, cfg.fine_rotations, cfg.fine_placement_px)
+        coarse, model = _models(shape)
+        for _ in range(cfg.polish):
+            x = _polish(coarse, x, self.cameras, self.targets, cfg)
+        fit = self.fit(model, x, self.fcfg)
+        iou, prec = self.judge(model, fit.x)
+        if not _plausible(coarse, fit.x, cfg):
+            iou = 0.0  # a wing through the body or turned over: not the animal
+        log.debug("hypothesis: overlap %.3f, wings on the foreground %.2f, residual %.2f px",
+                  iou, np.nanmean(list(prec.values())), fit.residual_px,
+                  extra={"state": fit.x, "stage": "hypothesis"})
+        return iou, fit, shape
+
+    def finish(self, fit, shape: FlyShape):
+        """The winner's shape refitted, its pose refined and restarted (module, step 5):
+        (overlap, wing precision, fit, shape)."""
+        cfg = self.cfg
+        if cfg.fit_shape and cfg.refit_body:
+            shape = fit_body_shape(shape, fit.x, self.cameras, self.targets, fit_length=True,
+                                   max_evaluations=cfg.shape_evaluations).shape
+        if cfg.fit_shape:
+            shape = fit_wing_scale(shape, fit.x, self.cameras, self.targets).shape
+        coarse, model = _models(shape)
+        x = _polish(coarse, fit.x, self.cameras, self.targets, cfg)
+        fit = self.fit(model, x, self.final)
+        iou, prec = self.judge(model, fit.x)
+        log.debug("refined: overlap %.3f, residual %.2f px", iou, fit.residual_px,
+                  extra={"state": fit.x, "stage": "refined"})
+        restart = replace(self.final, iterations=cfg.restart_iterations)
+        for _ in range(cfg.restart_rounds):
+            found = None
+            best = iou + cfg.symmetric_margin * _symmetric(fit.x, cfg.symmetric_deg)
+            if not _plausible(coarse, fit.x, cfg):
+                best = -np.inf  # any start that leaves the wings as the animal holds them
+            for name, x in _restarts(fit.x, cfg.hop_deg):
+                m = self.fit(model, x, restart)
+                i_m, p_m = self.judge(model, m.x)
+                log.debug("%s: overlap %.3f, residual %.2f px", name, i_m, m.residual_px,
+                          extra={"state": m.x, "stage": "restart"})
+                score = i_m + cfg.symmetric_margin * _symmetric(m.x, cfg.symmetric_deg)
+                if score > best and _plausible(coarse, m.x, cfg):
+                    found, best = (i_m, p_m, m), score
+            if found is None:
+                break
+            iou, prec, fit = found
+        return iou, prec, fit, shape
+
+
+def _restarts(x: np.ndarray, hop_deg: float) -> list:
+    """Named starts near x: each wing mirrored onto the other side, both wings turned about
+    their spans by -hop and +hop."""
+    out = []
+    for src, dst in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
+        y = x.copy()
+        y[_WING[dst]] = wing_quaternion(*wing_angles(x[_WING[src]], src), dst)
+        out.append((f"{src} mirrored", y))
+    for hop in (-hop_deg, hop_deg):
+        y = x.copy()
+        for side, sl in _WING.items():
+            theta, phi, psi = wing_angles(x[sl], side)
+            y[sl] = wing_quaternion(theta, phi, psi + np.deg2rad(hop), side)
+        out.append((f"wings turned {hop:+.0f} deg", y))
+    return out
+
+
+def _body_angle(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle (deg) between the body rotations of two states."""
+    return float(np.rad2deg((Rotation.from_quat(a[3:7]).inv()
+                             * Rotation.from_quat(b[3:7])).magnitude()))
 
 
 def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
                     cfg: AutoInitConfig | None = None,
-                    filter_cfg: FilterConfig | None = None, register_cfg=None,
-                    recover_cfg: RecoverConfig | None = None) -> AutoInitResult:
+                    filter_cfg: FilterConfig | None = None, register_cfg=None
+                    ) -> AutoInitResult:
     """The first frame's state and shape from its segmented views (see the module).
 
-    Raises RecordingError, with the numbers, when no hypothesis fits.
+    Raises RecordingError, with the numbers, when no hypothesis fits or two fit equally.
     """
-    from .init import registration_model
-
     cfg = cfg or AutoInitConfig()
-    rc = recover_cfg or RecoverConfig()
     fcfg = replace(filter_cfg or FilterConfig(), roll_constraint=False, full_every=1,
                    iterations=cfg.refine_iterations)
+    search = _Search(cameras, targets, cfg, fcfg, register_cfg)
     shape = shape or FlyShape()
     centre, axis, length = body_axis(cameras, targets)
     shape = shape.scaled(float(np.clip(length / shape.length, 0.4, 2.5)))
-    coarse = FlyModel(shape, n_u=16, n_v=12, n_wing=24)
-    q_wing = {"left_wing": np.array([0, 0, 0, 1.0]), "right_wing": np.array([0, 0, 0, 1.0])}
-    bodies = []
-    for Rb in _body_frames(axis, cfg.rolls):
+    q0 = np.array([0.0, 0.0, 0.0, 1.0])
+    frames = _body_frames(axis, cfg.rolls)
+
+    def body_state(shp, Rb):
         # the body's centre: the point of the model whose silhouette's centroid we measured
-        T = centre - Rb @ (0.5 * (shape.head_tip + shape.tail))
-        x = make_state(T, Rotation.from_matrix(Rb).as_quat(), q_wing["left_wing"],
-                       q_wing["right_wing"])
-        masks = part_masks(coarse, x, cameras, targets, parts=("body", "head"))
-        body_iou = silhouette_iou(masks, targets, parts=("body", "head"), against="body")
-        bodies.append((mean_iou(body_iou), x))
-    bodies.sort(key=lambda b: -b[0])
-    model = registration_model(shape)
-    P0 = np.diag(np.r_[np.full(3, 0.1), np.full(4, 0.1), np.full(8, 0.3)] ** 2)
+        T = centre - Rb @ (0.5 * (shp.head_tip + shp.tail))
+        return make_state(T, Rotation.from_matrix(Rb).as_quat(), q0, q0)
 
-    def correspond(x):
-        return register(model, x, cameras, targets, register_cfg)
-
-    def judge(x):
-        # silhouette overlap, and how well each wing lies on the foreground: one rendering
-        masks = part_masks(model, x, cameras, targets)
-        return mean_iou(silhouette_iou(masks, targets)), check_wings(masks, targets).precision
-
-    best = None
-    for _, x in bodies[: cfg.keep_bodies]:
-        fit = update(model, _place_wings(coarse, x, cameras, targets, rc), P0, correspond, fcfg)
-        iou, prec = judge(fit.x)
-        score = iou * np.nanmean(list(prec.values()))
-        if best is None or score > best[0]:
-            best = (score, fit)
-    _, fit = best
+    # the body's shape for each way the axis may point, fitted at the roll whose body
+    # overlaps the body masks best
+    shapes = [shape, shape]
     if cfg.fit_shape:
-        shape = fit_body_shape(shape, fit.x, cameras, targets, fit_length=True).shape
-        model = registration_model(shape)
-        coarse = FlyModel(shape, n_u=16, n_v=12, n_wing=24)
-    # a second look for each wing from the refined body, then a longer fit; the roll is
-    # helped by the wings' symmetry (the paper's constraint, bounded steps)
-    x = _place_wings(coarse, fit.x, cameras, targets, rc, keep_current=True)
-    final = replace(fcfg, iterations=cfg.final_iterations, roll_constraint=True)
-    fit = update(model, x, P0, correspond, final)
-    iou, prec = judge(fit.x)
+        coarse = FlyModel(shape, n_u=16, n_v=12, n_wing=8)
+        for d in range(2):
+            half = frames[d * cfg.rolls:(d + 1) * cfg.rolls]
+            ious = [mean_iou(silhouette_iou(part_masks(coarse, body_state(shape, Rb), cameras,
+                                                       targets, parts=("body", "head")),
+                                            targets, parts=("body", "head"), against="body"))
+                    for Rb in half]
+            x = body_state(shape, half[int(np.argmax(ious))])
+            shapes[d] = fit_body_shape(shape, x, cameras, targets, fit_length=True,
+                                       max_evaluations=cfg.direction_evaluations).shape
+    # every body hypothesis with its wings placed, ranked by the whole model's overlap
+    bodies = []
+    for i, Rb in enumerate(frames):
+        shp = shapes[i // cfg.rolls]
+        x, score = search.place(shp, body_state(shp, Rb), cfg.rotations, cfg.placement_px)
+        bodies.append((score, x, shp))
+    bodies.sort(key=lambda b: -b[0])
+    for rank, (score, x, _) in enumerate(bodies):
+        log.debug("body hypothesis %d: placement overlap %.3f", rank, score,
+                  extra={"state": x, "stage": "ranked"})
+    # the best few refined; the best of them finished
+    cands = sorted((search.candidate(shp, x) for _, x, shp in bodies[: cfg.keep_bodies]),
+                   key=lambda c: -c[0])
+    iou, prec, fit, shape = search.finish(*cands[0][1:])
+    # a close runner-up with another body is finished too before the winner is trusted
+    other = [c for c in cands[1:] if _body_angle(c[1].x, fit.x) > cfg.distinct_body_deg]
+    if other and other[0][0] >= iou - cfg.ambiguity_margin:
+        second = search.finish(*other[0][1:])
+        log.debug("runner-up finished: overlap %.3f against %.3f", second[0], iou,
+                  extra={"state": second[2].x, "stage": "runner-up"})
+        if abs(second[0] - iou) < cfg.tie_margin:
+            raise RecordingError(
+                f"automatic initialization failed: two poses with bodies "
+                f"{_body_angle(second[2].x, fit.x):.0f} deg apart fit the masks about "
+                f"equally well (overlaps {iou:.3f} and {second[0]:.3f}); give init points "
+                "(init_points.csv)")
+        if second[0] > iou:
+            iou, prec, fit, shape = second
     res = fit.residual_px
     worst_wing = min(prec.values())
+    if not _plausible(FlyModel(shape, n_u=16, n_v=12, n_wing=24), fit.x, cfg):
+        raise RecordingError(
+            "automatic initialization failed: the best pose found has a wing through the "
+            "body or turned over (its leading edge below the stroke plane); give init "
+            "points (init_points.csv)")
     if not (iou >= cfg.min_iou and np.isfinite(res) and res <= cfg.max_residual_px
             and worst_wing >= cfg.min_wing_precision):
         raise RecordingError(

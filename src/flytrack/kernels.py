@@ -568,3 +568,48 @@ def quat_matrices(q):
             return out, False
         out[i] = _quat_matrix(q[i] / s)
     return out, True
+
+
+@njit(cache=True, nogil=True)
+def fill_polygons(poly, h, w):
+    """Silhouettes (H, h * w) float32 of H closed polygons (H, n, 2) (x, y in pixels, the
+    pixel centre at integers): a pixel is 1 where its centre is inside (even-odd rule). A
+    polygon with a non-finite vertex is left empty. What wing placement scores thousands of
+    hypotheses with, where drawing each with OpenCV costs more than the drawing."""
+    H, n = poly.shape[0], poly.shape[1]
+    out = np.zeros((H, h * w), np.float32)
+    xs = np.empty(n)
+    for k in range(H):
+        ymin, ymax, finite = np.inf, -np.inf, True
+        for e in range(n):
+            y = poly[k, e, 1]
+            if not (np.isfinite(y) and np.isfinite(poly[k, e, 0])):
+                finite = False
+                break
+            ymin = min(ymin, y)
+            ymax = max(ymax, y)
+        if not finite:
+            continue
+        r0 = max(0, int(np.ceil(ymin)))
+        r1 = min(h - 1, int(np.floor(ymax)))
+        for r in range(r0, r1 + 1):
+            m = 0
+            for e in range(n):
+                x0, y0 = poly[k, e, 0], poly[k, e, 1]
+                x1, y1 = poly[k, (e + 1) % n, 0], poly[k, (e + 1) % n, 1]
+                if (y0 <= r < y1) or (y1 <= r < y0):
+                    xs[m] = x0 + (r - y0) * (x1 - x0) / (y1 - y0)
+                    m += 1
+            for i in range(1, m):  # insertion sort: a handful of crossings
+                v = xs[i]
+                j = i - 1
+                while j >= 0 and xs[j] > v:
+                    xs[j + 1] = xs[j]
+                    j -= 1
+                xs[j + 1] = v
+            for p in range(0, m - 1, 2):
+                c0 = max(0, int(np.ceil(xs[p])))
+                c1 = min(w - 1, int(np.floor(xs[p + 1])))
+                for c in range(c0, c1 + 1):
+                    out[k, r * w + c] = 1.0
+    return out

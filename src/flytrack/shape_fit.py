@@ -14,12 +14,13 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.optimize import minimize
+from scipy.optimize import minimize, minimize_scalar
 
 from .model import FlyModel, FlyShape
 from .render import render_rings
 
-__all__ = ["ShapeFit", "body_iou", "fit_body_shape", "reshape"]
+__all__ = ["ShapeFit", "body_iou", "fit_body_shape", "fit_wing_scale", "model_iou", "reshape",
+           "scale_wings"]
 
 
 @dataclass
@@ -58,28 +59,84 @@ def reshape(shape: FlyShape, params: np.ndarray) -> FlyShape:
     )
 
 
-def _coverage(model: FlyModel, pose: np.ndarray, cam, box) -> np.ndarray:
-    X0, Y0, X1, Y1 = box
-    sil = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
-    for part in ("body", "head"):
-        render_rings(model.world_rings(pose, part), cam, sil, box=box, antialias=True)
-    return sil.astype(np.float32) / 255.0
+def _mask_boxes(targets, against: str) -> list:
+    """Per view, the box (x0, y0, x1, y1) of the target's ``against`` mask in the image, or
+    None where the view has no target or nothing in the mask."""
+    out = []
+    for t in targets:
+        ys, xs = (None, None) if t is None else np.nonzero(getattr(t, against) > 0)
+        if t is None or len(xs) == 0:
+            out.append(None)
+            continue
+        x0, y0 = t.box[:2]
+        out.append((x0 + int(xs.min()), y0 + int(ys.min()), x0 + int(xs.max()) + 1,
+                    y0 + int(ys.max()) + 1))
+    return out
+
+
+def model_iou(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
+              parts=("body", "head"), against: str = "body", n_u: int = 16, n_v: int = 12,
+              n_wing: int = 8, mask_boxes: list | None = None) -> float:
+    """Mean soft IoU over the views of the shape's ``parts`` silhouettes (anti-aliased
+    coverage) and the targets' ``against`` masks (``"body"`` or ``"fg"``).
+
+    Only the box holding both the mask and the model is compared (``mask_boxes``, from
+    :func:`_mask_boxes`, saves finding the masks' boxes again on every call)."""
+    model = FlyModel(shape, n_u=n_u, n_v=n_v, n_wing=n_wing)
+    boxes = _mask_boxes(targets, against) if mask_boxes is None else mask_boxes
+    vals = []
+    rings = {p: model.world_rings(pose, p) for p in parts}  # the same in every view
+    for cam, t, mb in zip(cameras, targets, boxes, strict=True):
+        if t is None or mb is None:
+            continue
+        px = np.concatenate([cam.project(r).reshape(-1, 2) for r in rings.values()])
+        px = px[np.all(np.isfinite(px), axis=1)]
+        X0, Y0, X1, Y1 = t.box
+        x0 = int(np.clip(min(mb[0], np.floor(px[:, 0].min()) - 2), X0, X1))
+        y0 = int(np.clip(min(mb[1], np.floor(px[:, 1].min()) - 2), Y0, Y1))
+        x1 = int(np.clip(max(mb[2], np.ceil(px[:, 0].max()) + 3), x0, X1))
+        y1 = int(np.clip(max(mb[3], np.ceil(px[:, 1].max()) + 3), y0, Y1))
+        sil = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        for p, r in rings.items():
+            render_rings(r, cam, sil, box=(x0, y0, x1, y1), antialias=True,
+                         closed_outline=model.parts[p].closed_outline)
+        a = sil.astype(np.float32) / 255.0
+        m = getattr(t, against)[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0]
+        union = float(np.maximum(a, m).sum())
+        if union > 0:
+            vals.append(float(np.minimum(a, m).sum()) / union)
+    return float(np.mean(vals)) if vals else float("nan")
 
 
 def body_iou(shape: FlyShape, pose: np.ndarray, cameras, targets, *, n_u: int = 16,
              n_v: int = 12) -> float:
     """Mean soft IoU of the shape's body + head silhouettes and the body masks."""
-    model = FlyModel(shape, n_u=n_u, n_v=n_v, n_wing=8)
-    vals = []
-    for cam, t in zip(cameras, targets, strict=True):
-        if t is None:
-            continue
-        a = _coverage(model, pose, cam, t.box)
-        b = t.body
-        union = float(np.maximum(a, b).sum())
-        if union > 0:
-            vals.append(float(np.minimum(a, b).sum()) / union)
-    return float(np.mean(vals)) if vals else float("nan")
+    return model_iou(shape, pose, cameras, targets, n_u=n_u, n_v=n_v)
+
+
+def scale_wings(shape: FlyShape, k: float) -> FlyShape:
+    """The shape with both wings ``k`` times as large (about their hinges)."""
+    return replace(shape, wing_outline=tuple((x * k, y * k) for x, y in shape.wing_outline))
+
+
+def fit_wing_scale(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
+                   bounds: tuple = (0.6, 1.6)) -> ShapeFit:
+    """The wings' size (one factor about the hinges, the pose held) whose whole-model
+    silhouettes match the foreground best; the body as it is."""
+    parts = ("body", "head", "left_wing", "right_wing")
+    boxes = _mask_boxes(targets, "fg")
+
+    def iou(log_k):
+        return model_iou(scale_wings(shape, float(np.exp(log_k))), pose, cameras, targets,
+                         parts=parts, against="fg", n_wing=32, mask_boxes=boxes)
+
+    before = iou(0.0)
+    res = minimize_scalar(lambda v: -iou(v), bounds=np.log(bounds), method="bounded",
+                          options={"xatol": 0.01})
+    after = -float(res.fun)
+    if not after > before:
+        return ShapeFit(shape, before, before, int(res.nfev) + 1)
+    return ShapeFit(scale_wings(shape, float(np.exp(res.x))), before, after, int(res.nfev) + 1)
 
 
 def fit_body_shape(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
@@ -92,7 +149,8 @@ def fit_body_shape(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
     """
     inner = len(shape.body_radius) - 2
     n = 2 + inner
-    before = body_iou(shape, pose, cameras, targets)
+    boxes = _mask_boxes(targets, "body")
+    before = model_iou(shape, pose, cameras, targets, mask_boxes=boxes)
     count = [0]
 
     def full(p):
@@ -102,7 +160,8 @@ def fit_body_shape(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
         count[0] += 1
         if np.any(np.abs(p) > np.log(1.6)):  # beyond +-60 %: not this fly
             return 1.0
-        return 1.0 - body_iou(reshape(shape, full(p)), pose, cameras, targets)
+        return 1.0 - model_iou(reshape(shape, full(p)), pose, cameras, targets,
+                               mask_boxes=boxes)
 
     res = minimize(cost, np.zeros(n if fit_length else n - 1), method="Powell",
                    options={"maxfev": max_evaluations, "xtol": 1e-3, "ftol": 1e-5})

@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import math
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -278,14 +278,13 @@ def make_trajectory(scenario: str, duration: float, rng: np.random.Generator) ->
 def random_proportions(shape: FlyShape, rng: np.random.Generator, amount: float) -> FlyShape:
     """The shape with its length, width profile, head and wings each changed at random by up
     to +-``amount`` (a fraction), the width profile smoothly along the body."""
-    from .shape_fit import reshape
+    from .shape_fit import reshape, scale_wings
 
     inner = len(shape.body_radius) - 2
     a = np.log1p(amount)
     width = rng.uniform(-a, a) + 0.3 * rng.uniform(-a, a, inner)
     out = reshape(shape, np.r_[rng.uniform(-a, a), width, rng.uniform(-a, a)])
-    k = float(np.exp(rng.uniform(-a, a)))
-    return replace(out, wing_outline=tuple((x * k, y * k) for x, y in out.wing_outline))
+    return scale_wings(out, float(np.exp(rng.uniform(-a, a))))
 
 
 def random_start_orientation(traj: Trajectory, rng: np.random.Generator) -> None:

@@ -133,7 +133,7 @@ def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackCon
     if rec.init_points is None or cfg.auto_init:
         try:
             found = auto_initialize(rec.cameras, targets, shape, filter_cfg=cfg.filter,
-                                    register_cfg=cfg.register, recover_cfg=cfg.recover)
+                                    register_cfg=cfg.register)
         except RecordingError as exc:
             raise RecordingError(f"{rec.path}: {exc}") from None
         return found.state, found.shape
