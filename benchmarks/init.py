@@ -1,14 +1,16 @@
 """Initialization: from noisy clicks and fully automatic (no clicks), on random flies.
 
-Run: python benchmarks/init.py [--n 20] [--first-seed 9801]
+Run: python benchmarks/init.py [--n 20] [--first-seed 10301]
 
 Each recording: one synthetic frame, 3 cameras, 512 x 512, the body's orientation uniform
 over all rotations (upside down too), the fly 0.85-1.15 times the default size with random
-proportions (+-15 %), default noise, blur and defocus. The seeds are printed; none was used
-in development.
+proportions (+-15 %), default noise, blur and defocus. The seeds are printed; the default
+ones were used in no development (9801-9980 were).
 
-- clicks: the recording's init_points.csv (0.7 px click noise), the tracker's first frame;
-- automatic: flytrack.autoinit from the masks alone.
+- clicks: the six points projected from the truth into every view, each moved 1-2 px in a
+  random direction, then the tracker's initialization of the first frame;
+- automatic: flytrack.autoinit from the masks alone; its time includes segmenting the
+  first frame.
 
 Body orientation error is the angle between the estimated and true body rotations; wing
 error the angle between the estimated and true wing rotations (all three angles);
@@ -22,6 +24,7 @@ import argparse
 import json
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,12 +33,23 @@ from scipy.spatial.transform import Rotation
 from flytrack.autoinit import auto_initialize
 from flytrack.errors import RecordingError
 from flytrack.io import load_recording
-from flytrack.model import FlyShape
+from flytrack.model import LANDMARKS, FlyModel, FlyShape
 from flytrack.prior import read_pose_csv
 from flytrack.register import frame_targets
 from flytrack.shape_fit import body_iou
 from flytrack.synth import SynthConfig, synthesize
 from flytrack.track import TrackConfig, initial_state
+
+
+def _clicks(rec, shape: FlyShape, truth: np.ndarray, rng) -> dict:
+    """The six init points of the true pose in every view, each 1-2 px off at random."""
+    lm = FlyModel(shape).landmarks(truth)
+    out = {}
+    for name in LANDMARKS:
+        uv = np.array([c.project(lm[name]) for c in rec.cameras])
+        r, a = rng.uniform(1.0, 2.0, len(uv)), rng.uniform(0.0, 2 * np.pi, len(uv))
+        out[name] = uv + np.column_stack([r * np.cos(a), r * np.sin(a)])
+    return out
 
 
 def _angle(a, b) -> float:
@@ -45,7 +59,7 @@ def _angle(a, b) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=20)
-    ap.add_argument("--first-seed", type=int, default=9801)
+    ap.add_argument("--first-seed", type=int, default=10301)
     args = ap.parse_args()
     seeds = list(range(args.first_seed, args.first_seed + args.n))
     print(f"initialization on {args.n} random flies, seeds {seeds[0]}-{seeds[-1]}")
@@ -62,9 +76,12 @@ def main() -> None:
                                                                                       1.15)),
                                       masks=False))
             rec = load_recording(d)
+            t0 = time.perf_counter()
             targets = frame_targets(rec, 0)
+            t_segment = time.perf_counter() - t0
             truth = read_pose_csv(d / "truth.csv")[0]
             true_shape = FlyShape(**json.loads((d / "synth.json").read_text())["shape"])
+            rec = replace(rec, init_points=_clicks(rec, true_shape, truth, rng))
             # from clicks
             x, shape = initial_state(rec, targets, None, TrackConfig(fit_shape=False))
             iou0 = body_iou(shape, x, rec.cameras, targets)
@@ -75,7 +92,7 @@ def main() -> None:
             ok_c = eb <= 3 and abs(el) <= 3
             good_click += ok_c
             # automatic
-            t0 = time.perf_counter()
+            t0 = time.perf_counter() - t_segment
             try:
                 r = auto_initialize(rec.cameras, targets)
                 dt = time.perf_counter() - t0
@@ -91,7 +108,8 @@ def main() -> None:
                 dt = time.perf_counter() - t0
                 times.append(dt)
                 reported += 1
-                auto = f"{'':10s} {'':11s} {dt:5.2f}  reported: {str(exc)[:60]}..."
+                why = str(exc).removeprefix("automatic initialization failed: ")
+                auto = f"{'':10s} {'':11s} {dt:5.2f}  reported: {why[:110]}"
             print(f"{seed:5d} | {eb:12.2f} {el:6.2f} {iou0:8.3f} {iou1:8.3f} | {auto}",
                   flush=True)
     print(f"from clicks: body within 3 deg and length within 3 %: {good_click} of {args.n} "

@@ -50,7 +50,7 @@ from .kernels import fill_polygons
 from .kinematics import wing_angles, wing_quaternion
 from .model import FlyModel, FlyShape, make_state, rotation_matrices
 from .recover import check_wings, mean_iou, part_masks, silhouette_iou
-from .register import register
+from .register import register, residuals
 from .render import render_rings
 from .shape_fit import fit_body_shape, fit_wing_scale
 
@@ -417,6 +417,14 @@ def _models(shape: FlyShape) -> tuple[FlyModel, FlyModel]:
     return FlyModel(shape, n_u=16, n_v=12, n_wing=24), registration_model(shape)
 
 
+@dataclass
+class _Unfitted:
+    """A restart's start kept as it was (what a fit result offers the search)."""
+
+    x: np.ndarray
+    residual_px: float
+
+
 class _Search:
     """The frame's views and the fits that every stage of the search shares."""
 
@@ -432,6 +440,14 @@ class _Search:
         return update(model, x, self.P0, lambda y: register(model, y, self.cameras,
                                                              self.targets, self.register_cfg),
                       fcfg)
+
+    def residual(self, model: FlyModel, x: np.ndarray) -> float:
+        """Mean edge residual (px) of state x, as a fit reports it."""
+        corr = register(model, x, self.cameras, self.targets, self.register_cfg)
+        if not len(corr):
+            return float("nan")
+        return float(np.mean(np.linalg.norm(residuals(model, x[None], corr)[0], axis=1)
+                             / corr.mm_per_px))
 
     def judge(self, model: FlyModel, x: np.ndarray):
         """Silhouette overlap with the foreground, and how well each wing lies on it."""
@@ -486,12 +502,15 @@ class _Search:
                 best = -np.inf  # any start that leaves the wings as the animal holds them
             for name, x in _restarts(fit.x, cfg.hop_deg):
                 m = self.fit(model, x, restart)
-                i_m, p_m = self.judge(model, m.x)
-                log.debug("%s: overlap %.3f, residual %.2f px", name, i_m, m.residual_px,
-                          extra={"state": m.x, "stage": "restart"})
-                score = i_m + cfg.symmetric_margin * _symmetric(m.x, cfg.symmetric_deg)
-                if score > best and _plausible(coarse, m.x, cfg):
-                    found, best = (i_m, p_m, m), score
+                # the start itself too: registration may drift from a better overlap
+                for y, res_px in ((m.x, m.residual_px), (x, None)):
+                    i_m, p_m = self.judge(model, y)
+                    log.debug("%s%s: overlap %.3f", name, "" if res_px is None else ", fitted",
+                              i_m, extra={"state": y, "stage": "restart"})
+                    score = i_m + cfg.symmetric_margin * _symmetric(y, cfg.symmetric_deg)
+                    if score > best and _plausible(coarse, y, cfg):
+                        found, best = (i_m, p_m, m if res_px is not None else
+                                       _Unfitted(y, self.residual(model, y))), score
             if found is None:
                 break
             iou, prec, fit = found
@@ -499,19 +518,19 @@ class _Search:
 
 
 def _restarts(x: np.ndarray, hop_deg: float) -> list:
-    """Named starts near x: each wing mirrored onto the other side, both wings turned about
-    their spans by -hop and +hop."""
+    """Named starts near x: each wing mirrored onto the other side, each wing turned about
+    its span by -hop and +hop."""
     out = []
     for src, dst in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
         y = x.copy()
         y[_WING[dst]] = wing_quaternion(*wing_angles(x[_WING[src]], src), dst)
         out.append((f"{src} mirrored", y))
-    for hop in (-hop_deg, hop_deg):
-        y = x.copy()
-        for side, sl in _WING.items():
-            theta, phi, psi = wing_angles(x[sl], side)
+    for side, sl in _WING.items():
+        theta, phi, psi = wing_angles(x[sl], side)
+        for hop in (-hop_deg, hop_deg):
+            y = x.copy()
             y[sl] = wing_quaternion(theta, phi, psi + np.deg2rad(hop), side)
-        out.append((f"wings turned {hop:+.0f} deg", y))
+            out.append((f"{side} turned {hop:+.0f} deg", y))
     return out
 
 
