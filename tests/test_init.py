@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from flytrack.autoinit import auto_initialize, body_axis
+from flytrack.autoinit import AutoInitConfig, auto_initialize, body_axis
+from flytrack.errors import RecordingError
 from flytrack.io import load_recording
 from flytrack.model import FlyShape
 from flytrack.prior import read_pose_csv
@@ -76,6 +77,13 @@ def test_body_axis_and_automatic_start_on_an_upside_down_fly(tmp_path):
     for s in (slice(7, 11), slice(11, 15)):
         w = Rotation.from_quat(found.state[s]).inv() * Rotation.from_quat(truth[s])
         assert np.degrees(w.magnitude()) < 15
+    assert found.iou > 0.75 and found.residual_px < 1.5
+    # a runner-up with another body that fits about as well is a failure said, not a pick:
+    # with margins that make every runner-up a tie, the start is reported as ambiguous
+    tie = AutoInitConfig(ambiguity_margin=1.0, tie_margin=1.0, keep_bodies=2,
+                         distinct_body_deg=0.0)
+    with pytest.raises(RecordingError, match="about equally well"):
+        auto_initialize(rec.cameras, targets, cfg=tie)
 
 
 def test_filled_polygons_match_opencv_but_for_edge_pixels():

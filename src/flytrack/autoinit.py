@@ -323,16 +323,18 @@ class _View:
         Rb = rotation_matrices(x[3:7])
         outlines = {s: cam.project(o @ Rb.T + x[:3]) for s, o in grid.outline.items()}
         body_rings = {p: coarse.world_rings(x, p) for p in ("body", "head")}
-        pts = np.concatenate([o.reshape(-1, 2) for o in outlines.values()]
-                             + [cam.project(r).reshape(-1, 2) for r in body_rings.values()])
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        ext = [a.reshape(-1, 2) for a in (*outlines.values(),
+                                          *(cam.project(r) for r in body_rings.values()))]
+        with np.errstate(invalid="ignore"):
+            lo = np.nanmin([np.nanmin(a, axis=0) for a in ext], axis=0)
+            hi = np.nanmax([np.nanmax(a, axis=0) for a in ext], axis=0)
         X0, Y0, X1, Y1 = t.box
-        if len(pts) == 0:  # nothing projects (the fly behind the camera): the whole box
-            pts = np.array([[X0, Y0], [X1, Y1]], float)
-        x0 = int(np.clip(np.floor(pts[:, 0].min()) - 2, X0, X1))
-        y0 = int(np.clip(np.floor(pts[:, 1].min()) - 2, Y0, Y1))
-        x1 = int(np.clip(np.ceil(pts[:, 0].max()) + 3, x0, X1))
-        y1 = int(np.clip(np.ceil(pts[:, 1].max()) + 3, y0, Y1))
+        if not np.all(np.isfinite(np.r_[lo, hi])):  # nothing projects: the whole box
+            lo, hi = np.array([X0, Y0], float), np.array([X1, Y1], float)
+        x0 = int(np.clip(np.floor(lo[0]) - 2, X0, X1))
+        y0 = int(np.clip(np.floor(lo[1]) - 2, Y0, Y1))
+        x1 = int(np.clip(np.ceil(hi[0]) + 3, x0, X1))
+        y1 = int(np.clip(np.ceil(hi[1]) + 3, y0, Y1))
         f = max(1, int(round(max(x1 - x0, y1 - y0) / placement_px)))
         crop = (x0, y0, x1, y1)
         body = np.zeros((y1 - y0, x1 - x0), np.uint8)
@@ -456,7 +458,7 @@ class _Search:
                 check_wings(masks, self.targets).precision)
 
     def place(self, shape: FlyShape, x: np.ndarray, rotations: int, placement_px: float):
-        coarse = FlyModel(shape, n_u=16, n_v=12, n_wing=24)
+        coarse = FlyModel(shape, n_u=16, n_v=12, n_wing=16)
         grid = _Grid(coarse, _global_quats(self.cfg, rotations), self.cfg)
         return _place_wings(coarse, x, self.cameras, self.targets, grid, self.cfg,
                             placement_px)
