@@ -505,14 +505,14 @@ class _Search:
             for name, x in _restarts(fit.x, cfg.hop_deg):
                 m = self.fit(model, x, restart)
                 # the start itself too: registration may drift from a better overlap
-                for y, res_px in ((m.x, m.residual_px), (x, None)):
+                for y, fitted in ((m.x, True), (x, False)):
                     i_m, p_m = self.judge(model, y)
-                    log.debug("%s%s: overlap %.3f", name, "" if res_px is None else ", fitted",
-                              i_m, extra={"state": y, "stage": "restart"})
+                    log.debug("%s%s: overlap %.3f", name, ", fitted" if fitted else "", i_m,
+                              extra={"state": y, "stage": "restart"})
                     score = i_m + cfg.symmetric_margin * _symmetric(y, cfg.symmetric_deg)
                     if score > best and _plausible(coarse, y, cfg):
-                        found, best = (i_m, p_m, m if res_px is not None else
-                                       _Unfitted(y, self.residual(model, y))), score
+                        kept = m if fitted else _Unfitted(y, self.residual(model, y))
+                        found, best = (i_m, p_m, kept), score
             if found is None:
                 break
             iou, prec, fit = found
