@@ -481,6 +481,33 @@ class _Search:
                   extra={"state": fit.x, "stage": "hypothesis"})
         return iou, fit, shape
 
+    def restart(self, model: FlyModel, coarse: FlyModel, fit, iou: float, prec: dict):
+        """The fit, or a better one from the starts of :func:`_restarts`, each judged as it
+        is and fitted (registration may drift off a better overlap, and a start may need
+        the fit to come into it); mirror-image pairs of wings preferred by
+        ``symmetric_margin``. Rounds until no start is better."""
+        cfg = self.cfg
+        restart = replace(self.final, iterations=cfg.restart_iterations)
+        for _ in range(cfg.restart_rounds):
+            found = None
+            best = iou + cfg.symmetric_margin * _symmetric(fit.x, cfg.symmetric_deg)
+            if not _plausible(coarse, fit.x, cfg):
+                best = -np.inf  # any start that leaves the wings as the animal holds them
+            for name, x in _restarts(fit.x, cfg.hop_deg):
+                fitted = self.fit(model, x, restart)
+                for y, m in ((fitted.x, fitted), (x, None)):
+                    i_m, p_m = self.judge(model, y)
+                    log.debug("%s%s: overlap %.3f", name, ", fitted" if m else "", i_m,
+                              extra={"state": y, "stage": "restart"})
+                    score = i_m + cfg.symmetric_margin * _symmetric(y, cfg.symmetric_deg)
+                    if score > best and _plausible(coarse, y, cfg):
+                        kept = m if m is not None else _Unfitted(y, self.residual(model, y))
+                        found, best = (i_m, p_m, kept), score
+            if found is None:
+                break
+            iou, prec, fit = found
+        return iou, prec, fit
+
     def finish(self, fit, shape: FlyShape):
         """The winner's shape refitted, its pose refined and restarted (module, step 5):
         (overlap, wing precision, fit, shape)."""
@@ -496,26 +523,7 @@ class _Search:
         iou, prec = self.judge(model, fit.x)
         log.debug("refined: overlap %.3f, residual %.2f px", iou, fit.residual_px,
                   extra={"state": fit.x, "stage": "refined"})
-        restart = replace(self.final, iterations=cfg.restart_iterations)
-        for _ in range(cfg.restart_rounds):
-            found = None
-            best = iou + cfg.symmetric_margin * _symmetric(fit.x, cfg.symmetric_deg)
-            if not _plausible(coarse, fit.x, cfg):
-                best = -np.inf  # any start that leaves the wings as the animal holds them
-            for name, x in _restarts(fit.x, cfg.hop_deg):
-                m = self.fit(model, x, restart)
-                # the start itself too: registration may drift from a better overlap
-                for y, fitted in ((m.x, True), (x, False)):
-                    i_m, p_m = self.judge(model, y)
-                    log.debug("%s%s: overlap %.3f", name, ", fitted" if fitted else "", i_m,
-                              extra={"state": y, "stage": "restart"})
-                    score = i_m + cfg.symmetric_margin * _symmetric(y, cfg.symmetric_deg)
-                    if score > best and _plausible(coarse, y, cfg):
-                        kept = m if fitted else _Unfitted(y, self.residual(model, y))
-                        found, best = (i_m, p_m, kept), score
-            if found is None:
-                break
-            iou, prec, fit = found
+        iou, prec, fit = self.restart(model, coarse, fit, iou, prec)
         return iou, prec, fit, shape
 
 
