@@ -17,7 +17,7 @@ State ``p = [T (3), Qb (4), Qlw (4), Qrw (4)]``, quaternions scalar-last ``[x, y
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 from scipy.interpolate import BSpline
@@ -320,18 +320,23 @@ def _revolve(center: np.ndarray, tangent: np.ndarray, radius: np.ndarray, latera
     )
 
 
+@lru_cache(maxsize=32)
 def _tube_triangles(n_u: int, n_v: int) -> np.ndarray:
+    """Triangles of a tube of n_u rings of n_v points (the same for every shape: cached,
+    read-only)."""
     i, j = np.meshgrid(np.arange(n_u - 1), np.arange(n_v), indexing="ij")
     a = i * n_v + j
     b = i * n_v + (j + 1) % n_v
     c = (i + 1) * n_v + j
     d = (i + 1) * n_v + (j + 1) % n_v
-    return np.concatenate([np.stack([a, b, d], -1), np.stack([a, d, c], -1)]).reshape(-1, 3)
+    out = np.concatenate([np.stack([a, b, d], -1), np.stack([a, d, c], -1)]).reshape(-1, 3)
+    out.setflags(write=False)
+    return out
 
 
 def build_parts(shape: FlyShape, *, n_u: int = 24, n_v: int = 16,
-                n_wing: int = 48) -> dict[str, PartGeometry]:
-    """Sample every part of ``shape`` (local frames)."""
+                n_wing: int = 48, wings: bool = True) -> dict[str, PartGeometry]:
+    """Sample every part of ``shape`` (local frames); body and head only if not ``wings``."""
     u = 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, n_u))  # denser near the ends
     # body: C(u) in the x-z plane, R(u)
     cl = _clamped_spline(np.asarray(shape.centerline))
@@ -355,6 +360,8 @@ def build_parts(shape: FlyShape, *, n_u: int = 24, n_v: int = 16,
         parts[name] = PartGeometry(
             name, rings, rings.reshape(-1, 3), _tube_triangles(*rings.shape[:2]), False
         )
+    if not wings:
+        return parts
     # wings: closed planar outline, span along +y (right) or -y (left), in the z = 0 plane
     outline = _periodic_spline(np.asarray(shape.wing_outline))(
         np.linspace(0.0, 1.0, n_wing, endpoint=False)
@@ -379,12 +386,15 @@ class FlyModel:
         Rings along the body and points around each ring.
     n_wing : int
         Points on each wing outline.
+    wings : bool
+        False for a model of the body and head alone (what fitting the body's shape
+        renders thousands of times).
     """
 
     def __init__(self, shape: FlyShape | None = None, *, n_u: int = 24, n_v: int = 16,
-                 n_wing: int = 48):
+                 n_wing: int = 48, wings: bool = True):
         self.shape = shape if shape is not None else FlyShape()
-        self.parts = build_parts(self.shape, n_u=n_u, n_v=n_v, n_wing=n_wing)
+        self.parts = build_parts(self.shape, n_u=n_u, n_v=n_v, n_wing=n_wing, wings=wings)
         self.hinges = {s: self.shape.hinge_position(s) for s in WING_SIDES}
 
     @cached_property

@@ -82,7 +82,8 @@ def model_iou(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
 
     Only the box holding both the mask and the model is compared (``mask_boxes``, from
     :func:`_mask_boxes`, saves finding the masks' boxes again on every call)."""
-    model = FlyModel(shape, n_u=n_u, n_v=n_v, n_wing=n_wing)
+    model = FlyModel(shape, n_u=n_u, n_v=n_v, n_wing=n_wing,
+                     wings=any(p in ("left_wing", "right_wing") for p in parts))
     boxes = _mask_boxes(targets, against) if mask_boxes is None else mask_boxes
     vals = []
     rings = {p: model.world_rings(pose, p) for p in parts}  # the same in every view
