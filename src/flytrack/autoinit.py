@@ -607,12 +607,12 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
         second = search.finish(*other[0][1:])
         log.debug("runner-up finished: overlap %.3f against %.3f", second[0], iou,
                   extra={"state": second[2].x, "stage": "runner-up"})
-        if abs(second[0] - iou) < cfg.tie_margin:
+        apart = _body_angle(second[2].x, fit.x)
+        if abs(second[0] - iou) < cfg.tie_margin and apart > cfg.distinct_body_deg:
             raise RecordingError(
-                f"automatic initialization failed: two poses with bodies "
-                f"{_body_angle(second[2].x, fit.x):.0f} deg apart fit the masks about "
-                f"equally well (overlaps {iou:.3f} and {second[0]:.3f}); give init points "
-                "(init_points.csv)")
+                f"automatic initialization failed: two poses with bodies {apart:.0f} deg "
+                f"apart fit the masks about equally well (overlaps {iou:.3f} and "
+                f"{second[0]:.3f}); give init points (init_points.csv)")
         if second[0] > iou:
             iou, prec, fit, shape = second
     res = fit.residual_px
