@@ -45,20 +45,19 @@ from scipy.spatial.transform import Rotation
 
 from .camera import triangulate
 from .errors import RecordingError
-from .filter import FilterConfig, update
+from .filter import FilterConfig, mean_residual_px, update
 from .kernels import fill_polygons
 from .kinematics import wing_angles, wing_quaternion
-from .model import FlyModel, FlyShape, make_state, rotation_matrices
+from .model import WING_SLICES, FlyModel, FlyShape, make_state, rotation_matrices
 from .recover import check_wings, mean_iou, part_masks, silhouette_iou
-from .register import register, residuals
-from .render import render_rings
+from .register import register
+from .render import fill_projected
 from .shape_fit import fit_body_shape, fit_wing_scale
 
 __all__ = ["AutoInitConfig", "AutoInitResult", "auto_initialize", "body_axis"]
 
 log = logging.getLogger(__name__)
 
-_WING = {"left_wing": slice(7, 11), "right_wing": slice(11, 15)}
 
 
 @dataclass(frozen=True)
@@ -148,8 +147,7 @@ def _blob_moments(mask: np.ndarray):
 
 def body_axis(cameras, targets) -> tuple[np.ndarray, np.ndarray, float]:
     """World centre (3,), unit axis (3,) (either sign) and length (mm) of the body."""
-    cents, normals, weights, seen = [], [], [], []
-    lengths = []
+    cents, normals, weights, lengths = [], [], [], []
     for cam, t in zip(cameras, targets, strict=True):
         mom = None if t is None else _blob_moments(t.body > 0.5)
         if mom is None:
@@ -164,8 +162,7 @@ def body_axis(cameras, targets) -> tuple[np.ndarray, np.ndarray, float]:
         nrm /= np.linalg.norm(nrm)
         normals.append(nrm)
         weights.append(min(elong - 1.0, 3.0))
-        seen.append(cam)
-        lengths.append((cam, c_img, a, length))
+        lengths.append((cam, length))
     if len(normals) < 2:
         raise RecordingError("automatic initialization: the fly's body is seen in fewer than "
                              "two views of the first frame")
@@ -177,7 +174,7 @@ def body_axis(cameras, targets) -> tuple[np.ndarray, np.ndarray, float]:
     axis = np.linalg.svd(Nm)[2][-1]
     # the length: each view's apparent length over the axis' foreshortening in it
     est = []
-    for cam, _c, _a, length in lengths:
+    for cam, length in lengths:
         p0, p1 = cam.project(centre - axis), cam.project(centre + axis)
         px_per_mm = np.linalg.norm(p1 - p0) / 2.0
         if px_per_mm > 1e-6:
@@ -215,7 +212,7 @@ def _global_quats(cfg: AutoInitConfig, rotations: int) -> dict:
                                                       cfg.strokes)),
                            np.deg2rad(np.asarray(cfg.deviations_deg, float)),
                            np.deg2rad(np.arange(rotations) * 180.0 / rotations))
-            for s in _WING}
+            for s in WING_SLICES}
 
 
 def _local_quats(x: np.ndarray, cfg: AutoInitConfig) -> dict:
@@ -225,7 +222,7 @@ def _local_quats(x: np.ndarray, cfg: AutoInitConfig) -> dict:
                                                       cfg.local_deviation_deg,
                                                       cfg.local_rotation_deg)]
     out = {}
-    for s, sl in _WING.items():
+    for s, sl in WING_SLICES.items():
         theta, phi, psi = wing_angles(x[sl], s)
         out[s] = np.concatenate([x[None, sl], _angle_grid(s, theta + d[0], phi + d[1],
                                                           psi + d[2])])
@@ -283,7 +280,7 @@ def _plausible(model: FlyModel, x: np.ndarray, cfg: AutoInitConfig) -> bool:
     body and the leading edge up."""
     return all(bool(_leading_edge_up(x[sl], s, cfg.max_rotation_out_deg))
                and float(wing_inside_body(model, x[None, sl], s)[0]) <= cfg.max_inside
-               for s, sl in _WING.items())
+               for s, sl in WING_SLICES.items())
 
 
 class _Grid:
@@ -322,9 +319,8 @@ class _View:
     def __init__(self, coarse: FlyModel, x: np.ndarray, grid: _Grid, cam, t, placement_px):
         Rb = rotation_matrices(x[3:7])
         outlines = {s: cam.project(o @ Rb.T + x[:3]) for s, o in grid.outline.items()}
-        body_rings = {p: coarse.world_rings(x, p) for p in ("body", "head")}
-        ext = [a.reshape(-1, 2) for a in (*outlines.values(),
-                                          *(cam.project(r) for r in body_rings.values()))]
+        body_px = [cam.project(coarse.world_rings(x, p)) for p in ("body", "head")]
+        ext = [a.reshape(-1, 2) for a in (*outlines.values(), *body_px)]
         with np.errstate(invalid="ignore"):
             lo = np.nanmin([np.nanmin(a, axis=0) for a in ext], axis=0)
             hi = np.nanmax([np.nanmax(a, axis=0) for a in ext], axis=0)
@@ -338,8 +334,9 @@ class _View:
         f = max(1, int(round(max(x1 - x0, y1 - y0) / placement_px)))
         crop = (x0, y0, x1, y1)
         body = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        for r in body_rings.values():
-            render_rings(r, cam, body, box=crop, antialias=False)
+        for r in body_px:
+            if np.all(np.isfinite(r)):
+                fill_projected(r, body, crop)
         fg = t.fg > 0.5
         inner = fg[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0]
         self.body = _downsample(body > 0, f).ravel()
@@ -391,7 +388,7 @@ def _place_wings(coarse: FlyModel, x: np.ndarray, cameras, targets, grid: _Grid,
         if choice == before:
             break
     out = x.copy()
-    for side, sl in _WING.items():
+    for side, sl in WING_SLICES.items():
         out[sl] = grid.q[side][choice[side]]
     return out, score
 
@@ -406,8 +403,8 @@ def _polish(coarse: FlyModel, x: np.ndarray, cameras, targets, cfg: AutoInitConf
 def _symmetric(x: np.ndarray, max_deg: float) -> bool:
     """Whether the two wings are mirror images (stroke position, deviation and rotation
     each within ``max_deg``)."""
-    d = wing_angles(x[_WING["left_wing"]], "left_wing") - wing_angles(x[_WING["right_wing"]],
-                                                                      "right_wing")
+    left, right = (wing_angles(x[WING_SLICES[s]], s) for s in ("left_wing", "right_wing"))
+    d = left - right
     d = (d + np.pi) % (2 * np.pi) - np.pi
     return bool(np.all(np.abs(d) <= np.deg2rad(max_deg)))
 
@@ -437,6 +434,7 @@ class _Search:
         self.fcfg = fcfg
         self.final = replace(fcfg, iterations=cfg.final_iterations, roll_constraint=True)
         self.P0 = np.diag(np.r_[np.full(3, 0.1), np.full(4, 0.1), np.full(8, 0.3)] ** 2)
+        self._grids = {}  # (shape, rotations) -> (coarse model, _Grid)
 
     def fit(self, model: FlyModel, x: np.ndarray, fcfg: FilterConfig):
         return update(model, x, self.P0, lambda y: register(model, y, self.cameras,
@@ -445,11 +443,8 @@ class _Search:
 
     def residual(self, model: FlyModel, x: np.ndarray) -> float:
         """Mean edge residual (px) of state x, as a fit reports it."""
-        corr = register(model, x, self.cameras, self.targets, self.register_cfg)
-        if not len(corr):
-            return float("nan")
-        return float(np.mean(np.linalg.norm(residuals(model, x[None], corr)[0], axis=1)
-                             / corr.mm_per_px))
+        return mean_residual_px(model, x, register(model, x, self.cameras, self.targets,
+                                                   self.register_cfg))
 
     def judge(self, model: FlyModel, x: np.ndarray):
         """Silhouette overlap with the foreground, and how well each wing lies on it."""
@@ -458,8 +453,13 @@ class _Search:
                 check_wings(masks, self.targets).precision)
 
     def place(self, shape: FlyShape, x: np.ndarray, rotations: int, placement_px: float):
-        coarse = FlyModel(shape, n_u=16, n_v=12, n_wing=16)
-        grid = _Grid(coarse, _global_quats(self.cfg, rotations), self.cfg)
+        """x with its wings placed on the global grid of ``rotations`` rotations."""
+        key = (shape, rotations)
+        if key not in self._grids:  # the grid is in the body frame: one per shape
+            coarse = FlyModel(shape, n_u=16, n_v=12, n_wing=16)
+            self._grids[key] = coarse, _Grid(coarse, _global_quats(self.cfg, rotations),
+                                             self.cfg)
+        coarse, grid = self._grids[key]
         return _place_wings(coarse, x, self.cameras, self.targets, grid, self.cfg,
                             placement_px)
 
@@ -533,9 +533,9 @@ def _restarts(x: np.ndarray, hop_deg: float) -> list:
     out = []
     for src, dst in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
         y = x.copy()
-        y[_WING[dst]] = wing_quaternion(*wing_angles(x[_WING[src]], src), dst)
+        y[WING_SLICES[dst]] = wing_quaternion(*wing_angles(x[WING_SLICES[src]], src), dst)
         out.append((f"{src} mirrored", y))
-    for side, sl in _WING.items():
+    for side, sl in WING_SLICES.items():
         theta, phi, psi = wing_angles(x[sl], side)
         for hop in (-hop_deg, hop_deg):
             y = x.copy()
@@ -577,7 +577,7 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
     # overlaps the body masks best
     shapes = [shape, shape]
     if cfg.fit_shape:
-        coarse = FlyModel(shape, n_u=16, n_v=12, n_wing=8)
+        coarse = FlyModel(shape, n_u=16, n_v=12, wings=False)
         for d in range(2):
             half = frames[d * cfg.rolls:(d + 1) * cfg.rolls]
             ious = [mean_iou(silhouette_iou(part_masks(coarse, body_state(shape, Rb), cameras,

@@ -34,7 +34,7 @@ from .constraints import project
 from .model import FlyModel, align_state
 from .register import Correspondences, residuals, world_points
 
-__all__ = ["FilterConfig", "UpdateResult", "process_noise", "update"]
+__all__ = ["FilterConfig", "UpdateResult", "mean_residual_px", "process_noise", "update"]
 
 
 @dataclass(frozen=True)
@@ -119,6 +119,15 @@ def _sigma_residuals(model: FlyModel, x: np.ndarray, S: np.ndarray, corr: Corres
     return D
 
 
+def mean_residual_px(model: FlyModel, x: np.ndarray, corr: Correspondences) -> float:
+    """Mean point-to-ray residual (px) of state x against its correspondences (NaN with
+    none): what a fit reports."""
+    if not len(corr):
+        return float("nan")
+    r = np.linalg.norm(residuals(model, x[None], corr)[0], axis=1) / corr.mm_per_px
+    return float(np.mean(r))
+
+
 def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
            correspond: Callable[[np.ndarray], Correspondences], cfg: FilterConfig | None = None,
            refine: Callable[[np.ndarray, Correspondences], Correspondences] | None = None,
@@ -175,9 +184,4 @@ def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
             break
     P = S @ scipy.linalg.solve(A, S.T, assume_a="pos")
     P = 0.5 * (P + P.T)
-    if len(corr):
-        r = np.linalg.norm(residuals(model, x[None], corr)[0], axis=1) / corr.mm_per_px
-        res_px = float(np.mean(r))
-    else:
-        res_px = float("nan")
-    return UpdateResult(x, P, corr, res_px, it, converged, hist)
+    return UpdateResult(x, P, corr, mean_residual_px(model, x, corr), it, converged, hist)

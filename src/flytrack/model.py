@@ -74,6 +74,7 @@ def identity_state() -> np.ndarray:
 
 
 QUAT_SLICES = (slice(3, 7), slice(7, 11), slice(11, 15))
+WING_SLICES = {"left_wing": slice(7, 11), "right_wing": slice(11, 15)}  # in a state
 
 
 def normalize_state(p) -> np.ndarray:

@@ -24,14 +24,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from .kinematics import wing_quaternion
-from .model import FlyModel
+from .model import WING_SLICES, FlyModel
 from .render import render_rings
 
 __all__ = ["PARTS", "RecoverConfig", "WingCheck", "check_wings", "mean_iou", "part_masks",
            "score_hypotheses", "silhouette_iou", "wing_hypotheses"]
 
 PARTS = ("body", "head", "left_wing", "right_wing")
-_SLICES = {"left_wing": slice(7, 11), "right_wing": slice(11, 15)}
 
 
 @dataclass(frozen=True)
@@ -130,7 +129,7 @@ def wing_hypotheses(x: np.ndarray, side: str, cfg: RecoverConfig) -> np.ndarray:
     T, F, S = np.meshgrid(theta, phi, psi, indexing="ij")
     q = wing_quaternion(T.ravel(), F.ravel(), S.ravel(), side)
     out = np.repeat(x[None], len(q), axis=0)
-    out[:, _SLICES[side]] = q
+    out[:, WING_SLICES[side]] = q
     return out
 
 

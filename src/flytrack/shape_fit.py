@@ -17,7 +17,7 @@ import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
 from .model import FlyModel, FlyShape
-from .render import render_rings
+from .render import bounding_box, render_rings
 
 __all__ = ["ShapeFit", "body_iou", "fit_body_shape", "fit_wing_scale", "model_iou", "reshape",
            "scale_wings"]
@@ -64,8 +64,8 @@ def _mask_boxes(targets, against: str) -> list:
     None where the view has no target or nothing in the mask."""
     out = []
     for t in targets:
-        ys, xs = (None, None) if t is None else np.nonzero(getattr(t, against) > 0)
-        if t is None or len(xs) == 0:
+        ys, xs = np.nonzero(getattr(t, against) > 0) if t is not None else ((), ())
+        if len(xs) == 0:
             out.append(None)
             continue
         x0, y0 = t.box[:2]
@@ -90,13 +90,13 @@ def model_iou(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
     for cam, t, mb in zip(cameras, targets, boxes, strict=True):
         if t is None or mb is None:
             continue
-        px = np.concatenate([cam.project(r).reshape(-1, 2) for r in rings.values()])
-        px = px[np.all(np.isfinite(px), axis=1)]
+        bx = bounding_box(np.concatenate([cam.project(r).reshape(-1, 2)
+                                          for r in rings.values()]), cam, pad=2)
         X0, Y0, X1, Y1 = t.box
-        x0 = int(np.clip(min(mb[0], np.floor(px[:, 0].min()) - 2), X0, X1))
-        y0 = int(np.clip(min(mb[1], np.floor(px[:, 1].min()) - 2), Y0, Y1))
-        x1 = int(np.clip(max(mb[2], np.ceil(px[:, 0].max()) + 3), x0, X1))
-        y1 = int(np.clip(max(mb[3], np.ceil(px[:, 1].max()) + 3), y0, Y1))
+        if bx[2] <= bx[0]:  # nothing of the model in the image: the mask's box alone
+            bx = mb
+        x0, y0 = max(min(mb[0], bx[0]), X0), max(min(mb[1], bx[1]), Y0)
+        x1, y1 = min(max(mb[2], bx[2]), X1), min(max(mb[3], bx[3]), Y1)
         sil = np.zeros((y1 - y0, x1 - x0), np.uint8)
         for p, r in rings.items():
             render_rings(r, cam, sil, box=(x0, y0, x1, y1), antialias=True,
