@@ -86,12 +86,12 @@ def test_body_axis_and_automatic_start_on_an_upside_down_fly(tmp_path):
         auto_initialize(rec.cameras, targets, cfg=tie)
 
 
-def test_filled_polygons_match_opencv_but_for_edge_pixels():
-    """The compiled fill (pixel centres inside) against OpenCV's (every pixel an edge
-    touches): inside, the same; only pixels next to the outline may differ."""
+def test_polygon_spans_match_opencv_but_for_edge_pixels():
+    """The compiled fill (pixel centres inside, as row spans) against OpenCV's (every pixel
+    an edge touches): inside, the same; only pixels next to the outline may differ."""
     import cv2
 
-    from flytrack.kernels import fill_polygons
+    from flytrack.kernels import polygon_spans
 
     rng = np.random.default_rng(5)
     t = np.linspace(0, 2 * np.pi, 24, endpoint=False)
@@ -102,19 +102,45 @@ def test_filled_polygons_match_opencv_but_for_edge_pixels():
         polys.append(np.column_stack([c[0] + r * np.cos(t), c[1] + r * np.sin(t)]))
     polys = np.array(polys)
     polys[3, 5] = np.nan  # a polygon with a non-finite vertex is left empty
-    got = fill_polygons(polys, 40, 44).reshape(-1, 40, 44)
-    assert not got[3].any()
+    starts, spans = polygon_spans(polys, 40, 44)
+    assert starts[3] == starts[4]
+    assert np.all((spans[:, 1] < spans[:, 2]) & (spans[:, 2] <= 44) & (spans[:, 0] < 40))
     for i in (0, 1, 2, *range(4, 20)):
+        got = np.zeros((40, 44), bool)
+        for r, c0, c1 in spans[starts[i]:starts[i + 1]]:
+            assert not got[r, c0:c1].any()  # spans of one polygon never overlap
+            got[r, c0:c1] = True
         ref = np.zeros((40, 44), np.uint8)
         cv2.fillPoly(ref, [np.round(polys[i] * 16).astype(np.int32)], 1, cv2.LINE_8, 4)
         edge = cv2.polylines(np.zeros_like(ref), [np.round(polys[i] * 16).astype(np.int32)],
                              True, 1, 1, cv2.LINE_8, 4)
         edge = cv2.dilate(edge, np.ones((3, 3), np.uint8)) > 0
-        diff = (got[i] > 0) != (ref > 0)
+        diff = got != (ref > 0)
         assert not (diff & ~edge).any()
-        assert got[i].sum() > 0.6 * ref.sum()
+        assert got.sum() > 0.6 * ref.sum()
 
 
+def test_placement_scores_equal_a_direct_count(tmp_path):
+    """The span sums of wing placement (:class:`_View`) against IoUs counted on drawn masks."""
+    from flytrack.autoinit import AutoInitConfig, _global_quats, _Grid, _View
+    from flytrack.model import FlyModel
+
+    rec, targets, truth, shape = _first_frame(tmp_path, seed=4)
+    cfg = AutoInitConfig()
+    coarse = FlyModel(shape, n_u=16, n_v=12, n_wing=16)
+    grid = _Grid(coarse, _global_quats(cfg, cfg.rotations), cfg)
+    v = _View(coarse, truth, grid, rec.cameras[0], targets[0], 60.0)
+    assert v.body.any() and v.fg.any()
+    rng = np.random.default_rng(0)
+    for side, other in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
+        covered = v.body | v.mask(other, int(rng.integers(len(grid.q[other]))))
+        got = v.iou(side, covered)
+        assert got.shape == (len(grid.q[side]),)
+        for k in rng.choice(len(got), 12, replace=False):
+            u = covered | v.mask(side, int(k))
+            want = np.count_nonzero(u & v.fg) / (np.count_nonzero(u | v.fg) + v.fg_outside)
+            assert got[k] == pytest.approx(want, rel=1e-12)
+        assert 0 < got.max() <= 1
 def test_a_wing_through_the_body_or_turned_over_is_not_tried():
     from flytrack.autoinit import _leading_edge_up, wing_inside_body
     from flytrack.kinematics import wing_quaternion
@@ -145,3 +171,29 @@ def test_the_wings_size_is_fitted_to_the_foreground(tmp_path):
     assert fit.iou_after > fit.iou_before
     assert fit.shape.wing_length == pytest.approx(true_shape.wing_length, rel=0.05)
     assert fit.shape.length == start.length  # the body as it was
+
+
+def test_restarts_mirror_each_wing_and_turn_each_and_both():
+    from flytrack.autoinit import _restarts
+    from flytrack.kinematics import wing_angles, wing_quaternion
+    from flytrack.model import WING_SLICES, make_state
+
+    left = wing_quaternion(*np.deg2rad([-70.0, 10.0, 60.0]), "left_wing")
+    right = wing_quaternion(*np.deg2rad([-60.0, 15.0, 90.0]), "right_wing")
+    x = make_state(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), left, right)
+    starts = dict(_restarts(x, 35.0))
+    assert len(starts) == 8
+
+    def angles(y):
+        return {s: np.rad2deg(wing_angles(y[sl], s)) for s, sl in WING_SLICES.items()}
+
+    a = angles(x)
+    m = angles(starts["left_wing mirrored"])
+    assert np.allclose(m["right_wing"], a["left_wing"])  # the mirror image, on the right
+    assert np.allclose(m["left_wing"], a["left_wing"])
+    both = angles(starts["left_wing and right_wing turned +35 deg"])
+    one = angles(starts["right_wing turned -35 deg"])
+    for s in WING_SLICES:
+        assert np.allclose(both[s], a[s] + [0, 0, 35.0])
+    assert np.allclose(one["right_wing"], a["right_wing"] - [0, 0, 35.0])
+    assert np.allclose(one["left_wing"], a["left_wing"])

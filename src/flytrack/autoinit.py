@@ -18,14 +18,15 @@ the paper).
    is not the animal's and is never tried. Hypotheses are ranked by that overlap.
 4. The best ``keep_bodies``: each gets its own wings' size (one factor, fitted to the
    foreground), its wings placed again on a finer grid, and a short fit by filter updates
-   (registration); the one whose silhouettes overlap the foreground most wins.
+   (registration); a fit that takes a wing through the body has its wings placed again
+   where it put the body. The one whose silhouettes overlap the foreground most wins.
 5. The winner's body shape is fitted again at its pose, its wings' size too, and the pose
    refined with the roll constraint on. The rotation of a wing about its span is the
    least determined angle (a wing held over the back is half hidden by the body), so the
-   fit is restarted with each wing mirrored onto the other side and with both wings turned
-   by +-``hop_deg``; a mirror-image pair is preferred unless a free pair overlaps the
-   foreground clearly better (``symmetric_margin``), as a fly at rest holds its wings
-   symmetrically.
+   fit is restarted with each wing mirrored onto the other side and with each wing, and
+   both, turned by +-``hop_deg``; a mirror-image pair is preferred unless a free pair
+   overlaps the foreground clearly better (``symmetric_margin``), as a fly holds its wings
+   about symmetrically at rest and in flight.
 6. When another body hypothesis came close (within ``ambiguity_margin`` of the winner's
    overlap) it is finished the same way; if the two then still fit about equally well
    (within ``tie_margin``), the start is ambiguous and reported.
@@ -46,7 +47,7 @@ from scipy.spatial.transform import Rotation
 from .camera import triangulate
 from .errors import RecordingError
 from .filter import FilterConfig, mean_residual_px, update
-from .kernels import fill_polygons
+from .kernels import polygon_spans
 from .kinematics import wing_angles, wing_quaternion
 from .model import WING_SLICES, FlyModel, FlyShape, make_state, rotation_matrices
 from .recover import check_wings, mean_iou, part_masks, silhouette_iou
@@ -98,10 +99,11 @@ class AutoInitConfig:
     final_iterations: int = 12
     restart_iterations: int = 6
     restart_rounds: int = 2
+    restart_fits: int = 4  # of the starts, the best this many (as they are) also fitted
     hop_deg: float = 35.0
     # the overlap a pair of wings that are not mirror images (some angle more than
     # ``symmetric_deg`` apart) must gain over a pair that are
-    symmetric_margin: float = 0.01
+    symmetric_margin: float = 0.02
     symmetric_deg: float = 15.0
     # 6: a runner-up whose body is more than ``distinct_body_deg`` from the winner's and
     # whose overlap is within ``ambiguity_margin`` of the winner's finished one is finished
@@ -314,7 +316,7 @@ def _downsample(mask: np.ndarray, f: int) -> np.ndarray:
 class _View:
     """One camera's part of a wing placement: the fly's region (every hypothesis' reach)
     at a reduced resolution, its foreground, the body's silhouette and every wing
-    hypothesis' silhouette as float32 rows (H, pixels)."""
+    hypothesis' silhouette as row spans (:func:`~flytrack.kernels.polygon_spans`)."""
 
     def __init__(self, coarse: FlyModel, x: np.ndarray, grid: _Grid, cam, t, placement_px):
         Rb = rotation_matrices(x[3:7])
@@ -339,21 +341,38 @@ class _View:
                 fill_projected(r, body, crop)
         fg = t.fg > 0.5
         inner = fg[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0]
-        self.body = _downsample(body > 0, f).ravel()
-        self.fg = _downsample(inner, f).ravel()
+        self.body = _downsample(body > 0, f)
+        self.fg = _downsample(inner, f)
         # the foreground outside the fly's reach: in every union, at this resolution
         self.fg_outside = (np.count_nonzero(fg) - np.count_nonzero(inner)) / f ** 2
-        h, w = -(-(y1 - y0) // f), -(-(x1 - x0) // f)
-        self.stack = {s: fill_polygons(np.ascontiguousarray((o - (x0, y0) + 0.5) / f - 0.5),
-                                       h, w) for s, o in outlines.items()}
+        self.spans = {}
+        for s, o in outlines.items():
+            starts, spans = polygon_spans(np.ascontiguousarray((o - (x0, y0) + 0.5) / f - 0.5),
+                                          *self.fg.shape)
+            self.spans[s] = (starts, np.repeat(np.arange(len(starts) - 1), np.diff(starts)),
+                             spans)
+
+    def mask(self, side: str, k: int) -> np.ndarray:
+        """The silhouette (bool, the view's reduced size) of ``side``'s hypothesis k."""
+        starts, _, spans = self.spans[side]
+        r, c0, c1 = spans[starts[k]:starts[k + 1]].T
+        edges = np.zeros((self.fg.shape[0], self.fg.shape[1] + 1), np.int32)
+        np.add.at(edges, (r, c0), 1)
+        np.add.at(edges, (r, c1), -1)
+        return np.cumsum(edges, axis=1)[:, :-1] > 0
 
     def iou(self, side: str, covered: np.ndarray) -> np.ndarray:
         """IoU with the foreground of (covered | wing) for every hypothesis of ``side``."""
+        starts, k, spans = self.spans[side]
         free = ~covered
-        w = np.column_stack([self.fg & free, ~self.fg & free]).astype(np.float32)
-        gain = self.stack[side] @ w  # (H, 2): new pixels on and off the foreground
-        inter = np.count_nonzero(covered & self.fg) + gain[:, 0]
-        union = np.count_nonzero(covered | self.fg) + self.fg_outside + gain[:, 1]
+        gain = []  # per hypothesis: new pixels on and off the foreground
+        for img in (self.fg & free, ~self.fg & free):
+            c = np.zeros((img.shape[0], img.shape[1] + 1), np.int32)
+            np.cumsum(img, axis=1, out=c[:, 1:])
+            gain.append(np.bincount(k, c[spans[:, 0], spans[:, 2]] - c[spans[:, 0], spans[:, 1]],
+                                    minlength=len(starts) - 1))
+        inter = np.count_nonzero(covered & self.fg) + gain[0]
+        union = np.count_nonzero(covered | self.fg) + self.fg_outside + gain[1]
         return inter / np.maximum(union, 1.0)
 
 
@@ -380,7 +399,7 @@ def _place_wings(coarse: FlyModel, x: np.ndarray, cameras, targets, grid: _Grid,
             for v in views:
                 covered = v.body.copy()
                 if choice[other] >= 0:
-                    covered |= v.stack[other][choice[other]] > 0
+                    covered |= v.mask(other, choice[other])
                 total += v.iou(side, covered)
             total[~grid.allowed[side]] = -np.inf
             choice[side] = int(np.argmax(total))
@@ -473,6 +492,14 @@ class _Search:
         for _ in range(cfg.polish):
             x = _polish(coarse, x, self.cameras, self.targets, cfg)
         fit = self.fit(model, x, self.fcfg)
+        if not _plausible(coarse, fit.x, cfg):
+            # the fit took a wing through the body or turned it over: both placed again
+            # where the fit put the body, and fitted again (or kept as placed)
+            y, _ = self.place(shape, fit.x, cfg.fine_rotations, cfg.fine_placement_px)
+            y = _polish(coarse, y, self.cameras, self.targets, cfg)
+            fit = self.fit(model, y, self.fcfg)
+            if not _plausible(coarse, fit.x, cfg):
+                fit = _Unfitted(y, self.residual(model, y))
         iou, prec = self.judge(model, fit.x)
         if not _plausible(coarse, fit.x, cfg):
             iou = 0.0  # a wing through the body or turned over: not the animal
@@ -482,30 +509,33 @@ class _Search:
         return iou, fit, shape
 
     def restart(self, model: FlyModel, coarse: FlyModel, fit, iou: float, prec: dict):
-        """The fit, or a better one from the starts of :func:`_restarts`, each judged as it
-        is and fitted (registration may drift off a better overlap, and a start may need
-        the fit to come into it); mirror-image pairs of wings preferred by
-        ``symmetric_margin``. Rounds until no start is better."""
+        """The fit, or a better one from the starts of :func:`_restarts`: each judged as it
+        is, and the ``restart_fits`` best of them fitted too (registration may drift off a
+        better overlap, and a start may need the fit to come into it); mirror-image pairs
+        of wings preferred by ``symmetric_margin``. Rounds until no start is better."""
         cfg = self.cfg
         restart = replace(self.final, iterations=cfg.restart_iterations)
+
+        def scored(name, y, m):
+            i_m, p_m = self.judge(model, y)
+            log.debug("%s%s: overlap %.3f", name, ", fitted" if m else "", i_m,
+                      extra={"state": y, "stage": "restart"})
+            score = i_m + cfg.symmetric_margin * _symmetric(y, cfg.symmetric_deg)
+            return (score if _plausible(coarse, y, cfg) else -np.inf), i_m, p_m, y, m, name
+
         for _ in range(cfg.restart_rounds):
-            found = None
             best = iou + cfg.symmetric_margin * _symmetric(fit.x, cfg.symmetric_deg)
             if not _plausible(coarse, fit.x, cfg):
                 best = -np.inf  # any start that leaves the wings as the animal holds them
-            for name, x in _restarts(fit.x, cfg.hop_deg):
+            tried = [scored(name, x, None) for name, x in _restarts(fit.x, cfg.hop_deg)]
+            for _, _, _, x, _, name in sorted(tried, key=lambda t: -t[0])[: cfg.restart_fits]:
                 fitted = self.fit(model, x, restart)
-                for y, m in ((fitted.x, fitted), (x, None)):
-                    i_m, p_m = self.judge(model, y)
-                    log.debug("%s%s: overlap %.3f", name, ", fitted" if m else "", i_m,
-                              extra={"state": y, "stage": "restart"})
-                    score = i_m + cfg.symmetric_margin * _symmetric(y, cfg.symmetric_deg)
-                    if score > best and _plausible(coarse, y, cfg):
-                        kept = m if m is not None else _Unfitted(y, self.residual(model, y))
-                        found, best = (i_m, p_m, kept), score
-            if found is None:
+                tried.append(scored(name, fitted.x, fitted))
+            top = max(tried, key=lambda t: t[0])
+            if not top[0] > best:
                 break
-            iou, prec, fit = found
+            _, iou, prec, y, m, _ = top
+            fit = m if m is not None else _Unfitted(y, self.residual(model, y))
         return iou, prec, fit
 
     def finish(self, fit, shape: FlyShape):
@@ -528,19 +558,20 @@ class _Search:
 
 
 def _restarts(x: np.ndarray, hop_deg: float) -> list:
-    """Named starts near x: each wing mirrored onto the other side, each wing turned about
-    its span by -hop and +hop."""
+    """Named starts near x: each wing mirrored onto the other side, each wing and both
+    turned about their spans by -hop and +hop."""
     out = []
     for src, dst in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
         y = x.copy()
         y[WING_SLICES[dst]] = wing_quaternion(*wing_angles(x[WING_SLICES[src]], src), dst)
         out.append((f"{src} mirrored", y))
-    for side, sl in WING_SLICES.items():
-        theta, phi, psi = wing_angles(x[sl], side)
-        for hop in (-hop_deg, hop_deg):
+    for hop in (-hop_deg, hop_deg):
+        for sides in (("left_wing",), ("right_wing",), ("left_wing", "right_wing")):
             y = x.copy()
-            y[sl] = wing_quaternion(theta, phi, psi + np.deg2rad(hop), side)
-            out.append((f"{side} turned {hop:+.0f} deg", y))
+            for side in sides:
+                theta, phi, psi = wing_angles(x[WING_SLICES[side]], side)
+                y[WING_SLICES[side]] = wing_quaternion(theta, phi, psi + np.deg2rad(hop), side)
+            out.append((f"{' and '.join(sides)} turned {hop:+.0f} deg", y))
     return out
 
 

@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["best_window", "gate", "occluding_points", "occluding_points_blocks",
-           "pluecker_rays", "point_ray_residuals", "quat_matrices",
+           "pluecker_rays", "point_ray_residuals", "polygon_spans", "quat_matrices",
            "roll_symmetry_step", "search_edges", "slab_hulls"]
 
 
@@ -571,15 +571,21 @@ def quat_matrices(q):
 
 
 @njit(cache=True, nogil=True)
-def fill_polygons(poly, h, w):
-    """Silhouettes (H, h * w) float32 of H closed polygons (H, n, 2) (x, y in pixels, the
-    pixel centre at integers): a pixel is 1 where its centre is inside (even-odd rule). A
-    polygon with a non-finite vertex is left empty. What wing placement scores thousands of
-    hypotheses with, where drawing each with OpenCV costs more than the drawing."""
+def polygon_spans(poly, h, w):
+    """The pixels of H closed polygons (H, n, 2) (x, y in pixels, the pixel centre at
+    integers) whose centres are inside (even-odd rule) in an h x w image, as row spans:
+    ``starts`` (H + 1,) and int32 rows ``(S, 3)`` of (row, first column, end column), those
+    of polygon k at ``starts[k]:starts[k + 1]``. A polygon with a non-finite vertex has
+    none. What wing placement scores thousands of hypotheses with: summing an image over
+    a span is two lookups in its row-wise cumulative sum."""
     H, n = poly.shape[0], poly.shape[1]
-    out = np.zeros((H, h * w), np.float32)
+    cap = max(16, H * 32)
+    spans = np.empty((cap, 3), np.int32)
+    starts = np.zeros(H + 1, np.int64)
     xs = np.empty(n)
+    s = 0
     for k in range(H):
+        starts[k] = s
         ymin, ymax, finite = np.inf, -np.inf, True
         for e in range(n):
             y = poly[k, e, 1]
@@ -610,6 +616,15 @@ def fill_polygons(poly, h, w):
             for p in range(0, m - 1, 2):
                 c0 = max(0, int(np.ceil(xs[p])))
                 c1 = min(w - 1, int(np.floor(xs[p + 1])))
-                for c in range(c0, c1 + 1):
-                    out[k, r * w + c] = 1.0
-    return out
+                if c1 < c0:
+                    continue
+                if s == spans.shape[0]:
+                    grown = np.empty((2 * s, 3), np.int32)
+                    grown[:s] = spans
+                    spans = grown
+                spans[s, 0] = r
+                spans[s, 1] = c0
+                spans[s, 2] = c1 + 1
+                s += 1
+    starts[H] = s
+    return starts, spans[:s].copy()

@@ -68,10 +68,11 @@ def render_rings(rings_world: np.ndarray, camera: Camera, out: np.ndarray, *,
 
 
 def fill_projected(rings_px: np.ndarray, out: np.ndarray, box: tuple[int, int, int, int], *,
-                   closed_outline: bool = False) -> None:
-    """:func:`render_rings` (not antialiased) of rings already projected (n_u, n_v, 2), in
-    front of the camera: what registration, which has projected the points, draws."""
-    _fill(out, _fixed(rings_px, np.array(box[:2], dtype=float)), closed_outline, cv2.LINE_8)
+                   closed_outline: bool = False, antialias: bool = False) -> None:
+    """:func:`render_rings` of rings already projected (n_u, n_v, 2), in front of the
+    camera: what registration and the shape fit, which have projected the points, draw."""
+    _fill(out, _fixed(rings_px, np.array(box[:2], dtype=float)), closed_outline,
+          cv2.LINE_AA if antialias else cv2.LINE_8)
 
 
 def _fill(out: np.ndarray, fixed: np.ndarray, closed_outline: bool, line: int) -> None:

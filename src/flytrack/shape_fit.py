@@ -17,7 +17,7 @@ import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
 from .model import FlyModel, FlyShape
-from .render import bounding_box, render_rings
+from .render import bounding_box, fill_projected
 
 __all__ = ["ShapeFit", "body_iou", "fit_body_shape", "fit_wing_scale", "model_iou", "reshape",
            "scale_wings"]
@@ -86,21 +86,27 @@ def model_iou(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
                      wings=any(p in ("left_wing", "right_wing") for p in parts))
     boxes = _mask_boxes(targets, against) if mask_boxes is None else mask_boxes
     vals = []
-    rings = {p: model.world_rings(pose, p) for p in parts}  # the same in every view
+    rings = [model.world_rings(pose, p) for p in parts]  # the same in every view
+    sizes = np.cumsum([r.shape[0] * r.shape[1] for r in rings])[:-1]
+    points = np.concatenate([r.reshape(-1, 3) for r in rings])
     for cam, t, mb in zip(cameras, targets, boxes, strict=True):
         if t is None or mb is None:
             continue
-        bx = bounding_box(np.concatenate([cam.project(r).reshape(-1, 2)
-                                          for r in rings.values()]), cam, pad=2)
+        Xc = cam.to_camera(points)
+        px = cam.project_camera(Xc)
+        front = [bool(np.all(d > 0)) for d in np.split(Xc[:, 2], sizes)]
+        bx = bounding_box(px, cam, pad=2) if any(front) else (0, 0, 0, 0)
         X0, Y0, X1, Y1 = t.box
         if bx[2] <= bx[0]:  # nothing of the model in the image: the mask's box alone
             bx = mb
         x0, y0 = max(min(mb[0], bx[0]), X0), max(min(mb[1], bx[1]), Y0)
         x1, y1 = min(max(mb[2], bx[2]), X1), min(max(mb[3], bx[3]), Y1)
         sil = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        for p, r in rings.items():
-            render_rings(r, cam, sil, box=(x0, y0, x1, y1), antialias=True,
-                         closed_outline=model.parts[p].closed_outline)
+        for p, r, q, ok in zip(parts, rings, np.split(px, sizes), front, strict=True):
+            if ok:  # a part behind or through the camera: nothing sensible to draw
+                fill_projected(q.reshape(r.shape[:2] + (2,)), sil, (x0, y0, x1, y1),
+                               closed_outline=model.parts[p].closed_outline,
+                               antialias=True)
         a = sil.astype(np.float32) / 255.0
         m = getattr(t, against)[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0]
         union = float(np.maximum(a, m).sum())
