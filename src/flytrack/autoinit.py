@@ -538,9 +538,11 @@ class _Search:
             fit = m if m is not None else _Unfitted(y, self.residual(model, y))
         return iou, prec, fit
 
-    def finish(self, fit, shape: FlyShape):
+    def finish(self, fit, shape: FlyShape, winner: np.ndarray | None = None):
         """The winner's shape refitted, its pose refined and restarted (module, step 5):
-        (overlap, wing precision, fit, shape)."""
+        (overlap, wing precision, fit, shape). For a runner-up (``winner``, the winner's
+        finished state), None when its refined body is the winner's (within
+        ``distinct_body_deg``): the winner's restarts have covered that pose."""
         cfg = self.cfg
         if cfg.fit_shape and cfg.refit_body:
             shape = fit_body_shape(shape, fit.x, self.cameras, self.targets, fit_length=True,
@@ -553,6 +555,8 @@ class _Search:
         iou, prec = self.judge(model, fit.x)
         log.debug("refined: overlap %.3f, residual %.2f px", iou, fit.residual_px,
                   extra={"state": fit.x, "stage": "refined"})
+        if winner is not None and _body_angle(fit.x, winner) <= cfg.distinct_body_deg:
+            return None
         iou, prec, fit = self.restart(model, coarse, fit, iou, prec)
         return iou, prec, fit, shape
 
@@ -635,17 +639,21 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
     # a close runner-up with another body is finished too before the winner is trusted
     other = [c for c in cands[1:] if _body_angle(c[1].x, fit.x) > cfg.distinct_body_deg]
     if other and other[0][0] >= iou - cfg.ambiguity_margin:
-        second = search.finish(*other[0][1:])
-        log.debug("runner-up finished: overlap %.3f against %.3f", second[0], iou,
-                  extra={"state": second[2].x, "stage": "runner-up"})
-        apart = _body_angle(second[2].x, fit.x)
-        if abs(second[0] - iou) < cfg.tie_margin and apart > cfg.distinct_body_deg:
-            raise RecordingError(
-                f"automatic initialization failed: two poses with bodies {apart:.0f} deg "
-                f"apart fit the masks about equally well (overlaps {iou:.3f} and "
-                f"{second[0]:.3f}); give init points (init_points.csv)")
-        if second[0] > iou:
-            iou, prec, fit, shape = second
+        second = search.finish(*other[0][1:], winner=fit.x)
+        if second is None:
+            log.debug("runner-up refined into the winner's pose",
+                      extra={"state": fit.x, "stage": "runner-up"})
+        else:
+            log.debug("runner-up finished: overlap %.3f against %.3f", second[0], iou,
+                      extra={"state": second[2].x, "stage": "runner-up"})
+            apart = _body_angle(second[2].x, fit.x)
+            if abs(second[0] - iou) < cfg.tie_margin and apart > cfg.distinct_body_deg:
+                raise RecordingError(
+                    f"automatic initialization failed: two poses with bodies {apart:.0f} deg "
+                    f"apart fit the masks about equally well (overlaps {iou:.3f} and "
+                    f"{second[0]:.3f}); give init points (init_points.csv)")
+            if second[0] > iou:
+                iou, prec, fit, shape = second
     res = fit.residual_px
     worst_wing = min(prec.values())
     if not _plausible(FlyModel(shape, n_u=16, n_v=12, n_wing=24), fit.x, cfg):

@@ -282,6 +282,22 @@ def _clamped_spline(ctrl: np.ndarray, degree: int = 3) -> BSpline:
     return BSpline(t, ctrl, k)
 
 
+def _ends_dense(n: int) -> np.ndarray:
+    """n parameters over [0, 1], denser near the ends."""
+    return 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, n))
+
+
+@lru_cache(maxsize=64)
+def _clamped_basis(n_ctrl: int, n: int, derivative: int = 0) -> np.ndarray:
+    """(n, n_ctrl) values (or a derivative) of :func:`_clamped_spline`'s basis functions at
+    :func:`_ends_dense` (n): a curve's samples are this times its control points. The
+    same for every shape: cached, read-only."""
+    spline = _clamped_spline(np.eye(n_ctrl))
+    out = (spline.derivative(derivative) if derivative else spline)(_ends_dense(n))
+    out.setflags(write=False)
+    return out
+
+
 def _periodic_spline(ctrl: np.ndarray, degree: int = 3) -> BSpline:
     """Closed uniform B-spline through the periodic control polygon, u in [0, 1)."""
     ctrl = np.asarray(ctrl, dtype=float)
@@ -338,23 +354,23 @@ def _tube_triangles(n_u: int, n_v: int) -> np.ndarray:
 def build_parts(shape: FlyShape, *, n_u: int = 24, n_v: int = 16,
                 n_wing: int = 48, wings: bool = True) -> dict[str, PartGeometry]:
     """Sample every part of ``shape`` (local frames); body and head only if not ``wings``."""
-    u = 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, n_u))  # denser near the ends
-    # body: C(u) in the x-z plane, R(u)
-    cl = _clamped_spline(np.asarray(shape.centerline))
-    cxz = cl(u)
-    dxz = cl.derivative()(u)
+    # body: C(u) in the x-z plane, R(u), u denser near the ends
+    cl = np.asarray(shape.centerline)
+    cxz = _clamped_basis(len(cl), n_u) @ cl
+    dxz = _clamped_basis(len(cl), n_u, 1) @ cl
     center = np.column_stack([cxz[:, 0], np.zeros(n_u), cxz[:, 1]])
     tangent = np.column_stack([dxz[:, 0], np.zeros(n_u), dxz[:, 1]])
-    radius = _clamped_spline(np.asarray(shape.body_radius))(u)
+    radius = _clamped_basis(len(shape.body_radius), n_u) @ np.asarray(shape.body_radius)
     body = _revolve(center, tangent, radius, shape.lateral_ratio, n_v)
     # head: about the x axis
-    hu = 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, max(n_u // 2, 6)))
+    n_h = max(n_u // 2, 6)
+    hu = _ends_dense(n_h)
     hcenter = np.column_stack(
         [shape.head_start + shape.head_length * hu, np.zeros_like(hu),
          np.full_like(hu, shape.head_z)]
     )
     htan = np.tile([1.0, 0.0, 0.0], (len(hu), 1))
-    hradius = _clamped_spline(np.asarray(shape.head_radius))(hu)
+    hradius = _clamped_basis(len(shape.head_radius), n_h) @ np.asarray(shape.head_radius)
     head = _revolve(hcenter, htan, hradius, shape.lateral_ratio, n_v)
     parts = {}
     for name, rings in (("body", body), ("head", head)):
