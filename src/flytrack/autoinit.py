@@ -319,13 +319,14 @@ class _View:
     hypothesis' silhouette as row spans (:func:`~flytrack.kernels.polygon_spans`)."""
 
     def __init__(self, coarse: FlyModel, x: np.ndarray, grid: _Grid, cam, t, placement_px):
-        Rb = rotation_matrices(x[3:7])
-        outlines = {s: cam.project(o @ Rb.T + x[:3]) for s, o in grid.outline.items()}
+        # body frame -> camera frame in one product
+        M = cam.R @ rotation_matrices(x[3:7])
+        c = cam.R @ x[:3] + cam.t
+        outlines = {s: cam.project_camera(o @ M.T + c) for s, o in grid.outline.items()}
         body_px = [cam.project(coarse.world_rings(x, p)) for p in ("body", "head")]
         ext = [a.reshape(-1, 2) for a in (*outlines.values(), *body_px)]
-        with np.errstate(invalid="ignore"):
-            lo = np.nanmin([np.nanmin(a, axis=0) for a in ext], axis=0)
-            hi = np.nanmax([np.nanmax(a, axis=0) for a in ext], axis=0)
+        lo = np.fmin.reduce([np.fmin.reduce(a, axis=0) for a in ext], axis=0)  # NaN ignored
+        hi = np.fmax.reduce([np.fmax.reduce(a, axis=0) for a in ext], axis=0)
         X0, Y0, X1, Y1 = t.box
         if not np.all(np.isfinite(np.r_[lo, hi])):  # nothing projects: the whole box
             lo, hi = np.array([X0, Y0], float), np.array([X1, Y1], float)
