@@ -197,3 +197,31 @@ def test_restarts_mirror_each_wing_and_turn_each_and_both():
         assert np.allclose(both[s], a[s] + [0, 0, 35.0])
     assert np.allclose(one["right_wing"], a["right_wing"] - [0, 0, 35.0])
     assert np.allclose(one["left_wing"], a["left_wing"])
+
+
+def test_grow_body_adds_to_every_radius_and_to_both_ends():
+    from flytrack.shape_fit import grow_body
+
+    s = FlyShape()
+    g = grow_body(s, 0.05)
+    extent = lambda sh: sh.head_tip[0] - sh.tail[0]  # noqa: E731
+    assert extent(g) == pytest.approx(extent(s) + 0.1, rel=1e-9)
+    assert np.allclose(np.asarray(g.body_radius)[1:-1], np.asarray(s.body_radius)[1:-1] + 0.05)
+    assert np.allclose(np.asarray(g.head_radius)[1:-1], np.asarray(s.head_radius)[1:-1] + 0.05)
+    assert np.all(np.asarray(grow_body(s, -10.0).body_radius)[1:-1] > 0)  # never below 0
+
+
+def test_a_thinned_body_is_grown_back_to_the_edges(tmp_path):
+    """A shape thinner than the animal (as one fitted to body masks is) is grown by the
+    median offset of registration's body edges, to about the animal's own width."""
+    from flytrack.autoinit import _Search
+    from flytrack.filter import FilterConfig
+    from flytrack.shape_fit import grow_body
+
+    rec, targets, truth, true_shape = _first_frame(tmp_path, seed=8, noise=0.004)
+    thin = grow_body(true_shape, -0.03)  # 30 um thinner and shorter: about 1 px here
+    search = _Search(rec.cameras, targets, AutoInitConfig(), FilterConfig(), None)
+    grown = search.edge_matched(thin, truth)
+    width = lambda sh: float(np.mean(np.asarray(sh.body_radius)[1:-1]))  # noqa: E731
+    assert abs(width(grown) - width(true_shape)) < 0.4 * abs(width(thin) - width(true_shape))
+    assert abs(grown.length - true_shape.length) < 0.5 * abs(thin.length - true_shape.length)

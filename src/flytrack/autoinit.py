@@ -53,7 +53,7 @@ from .model import WING_SLICES, FlyModel, FlyShape, make_state, rotation_matrice
 from .recover import check_wings, mean_iou, part_masks, silhouette_iou
 from .register import register
 from .render import fill_projected
-from .shape_fit import fit_body_shape, fit_wing_scale
+from .shape_fit import fit_body_shape, fit_wing_scale, grow_body
 
 __all__ = ["AutoInitConfig", "AutoInitResult", "auto_initialize", "body_axis"]
 
@@ -95,8 +95,10 @@ class AutoInitConfig:
     refine_iterations: int = 6
     # 5: the winner finished: its body shape refitted, a longer fit, restarts
     refit_body: bool = True
+    max_grow_px: float = 2.0  # the refitted body grown to registration's edges, at most
     shape_evaluations: int = 150
     final_iterations: int = 12
+    roll_constraint: bool = True  # in the winner's fits (the paper's Appendix)
     restart_iterations: int = 6
     restart_rounds: int = 2
     restart_fits: int = 4  # of the starts, the best this many (as they are) also fitted
@@ -111,9 +113,11 @@ class AutoInitConfig:
     distinct_body_deg: float = 30.0
     ambiguity_margin: float = 0.06
     tie_margin: float = 0.01
-    # 7: the result's judgement
-    min_iou: float = 0.7
-    max_residual_px: float = 2.0
+    # 7: the result's judgement. On 180 synthetic development flies (3 views, the fly about
+    # 80 px long) the right starts overlapped 0.76-0.91 with residuals up to 1.6 px; a
+    # smaller image of the fly overlaps less (its outline is a larger part of it)
+    min_iou: float = 0.75
+    max_residual_px: float = 1.75
     min_wing_precision: float = 0.7
 
 
@@ -452,7 +456,8 @@ class _Search:
         self.cameras, self.targets, self.cfg, self.register_cfg = cameras, targets, cfg, \
             register_cfg
         self.fcfg = fcfg
-        self.final = replace(fcfg, iterations=cfg.final_iterations, roll_constraint=True)
+        self.final = replace(fcfg, iterations=cfg.final_iterations,
+                             roll_constraint=cfg.roll_constraint)
         self.P0 = np.diag(np.r_[np.full(3, 0.1), np.full(4, 0.1), np.full(8, 0.3)] ** 2)
         self._grids = {}  # (shape, rotations) -> (coarse model, _Grid)
 
@@ -465,6 +470,24 @@ class _Search:
         """Mean edge residual (px) of state x, as a fit reports it."""
         return mean_residual_px(model, x, register(model, x, self.cameras, self.targets,
                                                    self.register_cfg))
+
+    def edge_matched(self, shape: FlyShape, x: np.ndarray) -> FlyShape:
+        """The body grown (or thinned) by the median offset of registration's body edges at
+        x: a shape fitted to the body masks is thinner than the animal's edges (the blended
+        pixels at its outline are classed as appendage), and registration would pull the
+        pose to make up for it."""
+        from .init import registration_model
+
+        corr = register(registration_model(shape), x, self.cameras, self.targets,
+                        self.register_cfg)
+        body = corr.group == 0
+        if np.count_nonzero(body) < 20:
+            return shape
+        px = float(np.clip(np.median(corr.offset_px[body]), -self.cfg.max_grow_px,
+                           self.cfg.max_grow_px))
+        log.debug("body edges %.2f px outside the shape", px,
+                  extra={"state": x, "stage": "edges"})
+        return grow_body(shape, px * float(np.median(corr.mm_per_px[body])))
 
     def judge(self, model: FlyModel, x: np.ndarray):
         """Silhouette overlap with the foreground, and how well each wing lies on it."""
@@ -548,6 +571,7 @@ class _Search:
         if cfg.fit_shape and cfg.refit_body:
             shape = fit_body_shape(shape, fit.x, self.cameras, self.targets, fit_length=True,
                                    max_evaluations=cfg.shape_evaluations).shape
+            shape = self.edge_matched(shape, fit.x)
         if cfg.fit_shape:
             shape = fit_wing_scale(shape, fit.x, self.cameras, self.targets).shape
         coarse, model = _models(shape)
@@ -621,8 +645,9 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
                                             targets, parts=("body", "head"), against="body"))
                     for Rb in half]
             x = body_state(shape, half[int(np.argmax(ious))])
-            shapes[d] = fit_body_shape(shape, x, cameras, targets, fit_length=True,
-                                       max_evaluations=cfg.direction_evaluations).shape
+            shapes[d] = search.edge_matched(
+                fit_body_shape(shape, x, cameras, targets, fit_length=True,
+                               max_evaluations=cfg.direction_evaluations).shape, x)
     # every body hypothesis with its wings placed, ranked by the whole model's overlap
     bodies = []
     for i, Rb in enumerate(frames):

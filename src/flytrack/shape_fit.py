@@ -19,8 +19,8 @@ from scipy.optimize import minimize, minimize_scalar
 from .model import FlyModel, FlyShape
 from .render import bounding_box, fill_projected
 
-__all__ = ["ShapeFit", "body_iou", "fit_body_shape", "fit_wing_scale", "model_iou", "reshape",
-           "scale_wings"]
+__all__ = ["ShapeFit", "body_iou", "fit_body_shape", "fit_wing_scale", "grow_body", "model_iou",
+           "reshape", "scale_wings"]
 
 
 @dataclass
@@ -119,6 +119,20 @@ def body_iou(shape: FlyShape, pose: np.ndarray, cameras, targets, *, n_u: int = 
              n_v: int = 12) -> float:
     """Mean soft IoU of the shape's body + head silhouettes and the body masks."""
     return model_iou(shape, pose, cameras, targets, n_u=n_u, n_v=n_v)
+
+
+def grow_body(shape: FlyShape, d: float) -> FlyShape:
+    """The shape with its body and head ``d`` mm thicker all round (the inner radius control
+    values; none below a tenth of itself) and ``d`` mm longer at each end."""
+    out = {}
+    for name in ("body_radius", "head_radius"):
+        r = np.asarray(getattr(shape, name), float).copy()
+        r[1:-1] = np.maximum(r[1:-1] + d, 0.1 * r[1:-1])
+        out[name] = tuple(r)
+    extent = shape.head_tip[0] - shape.tail[0]
+    k = max(extent + 2 * d, 0.5 * extent) / extent
+    return reshape(replace(shape, **out), np.r_[np.log(k), np.zeros(len(shape.body_radius) - 2),
+                                               0.0])
 
 
 def scale_wings(shape: FlyShape, k: float) -> FlyShape:
