@@ -1,12 +1,12 @@
 """Initialization: from noisy clicks and fully automatic (no clicks), on random flies.
 
-Run: python benchmarks/init.py [--n 20] [--first-seed 10701]
+Run: python benchmarks/init.py [--n 20] [--first-seed 11201]
 
 Each recording: one synthetic frame, 3 cameras, 512 x 512, the body's orientation uniform
 over all rotations (upside down too), the fly 0.85-1.15 times the default size with random
 proportions (+-15 %), default noise, blur and defocus. The seeds are printed; the default
 ones were used in no development (9801-9980 and 10001-10100 were) and no earlier
-measurement (10301-10620 were).
+measurement (10301-10620 and 10701-11120 were).
 
 - clicks: the six points projected from the truth into every view, each moved 1-2 px in a
   random direction, then the tracker's initialization of the first frame;
@@ -60,7 +60,7 @@ def _angle(a, b) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=20)
-    ap.add_argument("--first-seed", type=int, default=10701)
+    ap.add_argument("--first-seed", type=int, default=11201)
     args = ap.parse_args()
     seeds = list(range(args.first_seed, args.first_seed + args.n))
     print(f"initialization on {args.n} random flies, seeds {seeds[0]}-{seeds[-1]}")
