@@ -9,7 +9,10 @@ the paper).
    looks in them). The body length comes from the views' apparent lengths.
 2. The body's shape (length, width profile, head) is fitted to the body masks once for
    each way the axis may point: the body's silhouettes hardly tell roll or head from tail,
-   but a shape fitted the wrong way round fits the wings' evidence worse.
+   but a shape fitted the wrong way round fits the wings' evidence worse. The fitted body
+   is then grown by the median offset of registration's body edges (about 0.6 px): the
+   body masks lose the animal's blended outline pixels to the appendages, and a body
+   thinner than the edges that registration finds makes it pull the pose off the animal.
 3. What silhouettes cannot tell directly (head or tail first, roll, upside down) is
    resolved by hypotheses: both directions of the axis times ``rolls`` rolls about it.
    For each, both wings are placed on a grid of stroke positions, deviations and
@@ -20,16 +23,18 @@ the paper).
    foreground), its wings placed again on a finer grid, and a short fit by filter updates
    (registration); a fit that takes a wing through the body has its wings placed again
    where it put the body. The one whose silhouettes overlap the foreground most wins.
-5. The winner's body shape is fitted again at its pose, its wings' size too, and the pose
-   refined with the roll constraint on. The rotation of a wing about its span is the
-   least determined angle (a wing held over the back is half hidden by the body), so the
-   fit is restarted with each wing mirrored onto the other side and with each wing, and
-   both, turned by +-``hop_deg``; a mirror-image pair is preferred unless a free pair
-   overlaps the foreground clearly better (``symmetric_margin``), as a fly holds its wings
-   about symmetrically at rest and in flight.
+5. The winner's body shape is fitted again at its pose (and grown to the edges), its
+   wings' size too, and the pose refined with the roll constraint on. A runner-up
+   (step 6) whose refined body is the winner's goes no further. The rotation of a wing
+   about its span is the least determined angle (a wing held over the back is half hidden
+   by the body), so the fit is restarted with each wing mirrored onto the other side and
+   with each wing, and both, turned by +-``hop_deg``; a mirror-image pair is preferred
+   unless a free pair overlaps the foreground clearly better (``symmetric_margin``), as a
+   fly holds its wings about symmetrically at rest and in flight.
 6. When another body hypothesis came close (within ``ambiguity_margin`` of the winner's
-   overlap) it is finished the same way; if the two then still fit about equally well
-   (within ``tie_margin``), the start is ambiguous and reported.
+   overlap, and more than ``distinct_body_deg`` from its body) it is finished the same
+   way; if the two then still fit about equally well (within ``tie_margin``), the start is
+   ambiguous and reported.
 7. The result is judged: a silhouette overlap below ``min_iou``, a mean edge residual above
    ``max_residual_px`` or a wing mostly off the foreground is a failure, reported with its
    numbers, never a silent start.
