@@ -225,3 +225,20 @@ def test_a_thinned_body_is_grown_back_to_the_edges(tmp_path):
     width = lambda sh: float(np.mean(np.asarray(sh.body_radius)[1:-1]))  # noqa: E731
     assert abs(width(grown) - width(true_shape)) < 0.4 * abs(width(thin) - width(true_shape))
     assert abs(grown.length - true_shape.length) < 0.5 * abs(thin.length - true_shape.length)
+
+
+def test_the_residual_limit_grows_with_the_fly_in_pixels():
+    """The body's length in pixels (what the residual limit scales with) is the length over
+    the pixel's size at the body's depth, and doubles with the focal length."""
+    from flytrack.autoinit import _length_px
+    from flytrack.camera import Camera
+    from flytrack.model import make_state
+
+    K = np.array([[800.0, 0, 256], [0, 800.0, 256], [0, 0, 1]])
+    cam = Camera(K, np.eye(3), np.array([0.0, 0.0, 100.0]), 512, 512, "c")
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    x = make_state(np.array([1.0, 0.0, 20.0]), q, q, q)  # 120 mm in front of the camera
+    shape = FlyShape()
+    assert _length_px(shape, x, [cam]) == pytest.approx(shape.length * 800.0 / 120.0)
+    big = Camera(K * [[2], [2], [1]], np.eye(3), np.array([0.0, 0.0, 100.0]), 1024, 1024, "b")
+    assert _length_px(shape, x, [cam, big]) == pytest.approx(1.5 * _length_px(shape, x, [cam]))

@@ -36,8 +36,9 @@ the paper).
    way; if the two then still fit about equally well (within ``tie_margin``), the start is
    ambiguous and reported.
 7. The result is judged: a silhouette overlap below ``min_iou``, a mean edge residual above
-   ``max_residual_px`` or a wing mostly off the foreground is a failure, reported with its
-   numbers, never a silent start.
+   ``max_residual_px`` (or ``max_residual_bl`` of the body's length in pixels, where that
+   is more) or a wing mostly off the foreground is a failure, reported with its numbers,
+   never a silent start.
 """
 
 from __future__ import annotations
@@ -122,7 +123,11 @@ class AutoInitConfig:
     # 80 px long) the right starts overlapped 0.76-0.91 with residuals up to 1.6 px; a
     # smaller image of the fly overlaps less (its outline is a larger part of it)
     min_iou: float = 0.75
+    # the edges' mean residual: at most this many pixels, or this fraction of the body's
+    # length in the views where that is more (a shape's misfit is a fraction of the animal,
+    # so its pixels grow with the image scale)
     max_residual_px: float = 1.75
+    max_residual_bl: float = 0.02
     min_wing_precision: float = 0.7
 
 
@@ -567,6 +572,24 @@ class _Search:
             fit = m if m is not None else _Unfitted(y, self.residual(model, y))
         return iou, prec, fit
 
+    def mirrored(self, model: FlyModel, coarse: FlyModel, x: np.ndarray) -> np.ndarray:
+        """x, or x with one wing mirrored onto the other side where that overlaps the
+        foreground better, judged as they are: before a fit with the roll constraint, which
+        would turn the body to make a misplaced wing's pair symmetric."""
+        cfg = self.cfg
+        best, out = -np.inf, x
+        starts = [("as placed", x)] + [s for s in _restarts(x, cfg.hop_deg)
+                                       if s[0].endswith("mirrored")]
+        for name, y in starts:
+            if not _plausible(coarse, y, cfg):
+                continue
+            iou, _ = self.judge(model, y)
+            log.debug("before the fit, %s: overlap %.3f", name, iou,
+                      extra={"state": y, "stage": "mirrored"})
+            if iou > best:
+                best, out = iou, y
+        return out
+
     def finish(self, fit, shape: FlyShape, winner: np.ndarray | None = None):
         """The winner's shape refitted, its pose refined and restarted (module, step 5):
         (overlap, wing precision, fit, shape). For a runner-up (``winner``, the winner's
@@ -580,7 +603,8 @@ class _Search:
         if cfg.fit_shape:
             shape = fit_wing_scale(shape, fit.x, self.cameras, self.targets).shape
         coarse, model = _models(shape)
-        x = _polish(coarse, fit.x, self.cameras, self.targets, cfg)
+        x = self.mirrored(model, coarse,
+                          _polish(coarse, fit.x, self.cameras, self.targets, cfg))
         fit = self.fit(model, x, self.final)
         iou, prec = self.judge(model, fit.x)
         log.debug("refined: overlap %.3f, residual %.2f px", iou, fit.residual_px,
@@ -607,6 +631,13 @@ def _restarts(x: np.ndarray, hop_deg: float) -> list:
                 y[WING_SLICES[side]] = wing_quaternion(theta, phi, psi + np.deg2rad(hop), side)
             out.append((f"{' and '.join(sides)} turned {hop:+.0f} deg", y))
     return out
+
+
+def _length_px(shape: FlyShape, x: np.ndarray, cameras) -> float:
+    """The body's length in pixels where it is, seen side on (mean over the views)."""
+    px = [shape.length * cam.K[0, 0] / d for cam in cameras
+          if (d := float(cam.depth(x[:3]))) > 0]
+    return float(np.mean(px)) if px else 0.0
 
 
 def _body_angle(a: np.ndarray, b: np.ndarray) -> float:
@@ -692,12 +723,13 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
             "automatic initialization failed: the best pose found has a wing through the "
             "body or turned over (its leading edge below the stroke plane); give init "
             "points (init_points.csv)")
-    if not (iou >= cfg.min_iou and np.isfinite(res) and res <= cfg.max_residual_px
+    max_res = max(cfg.max_residual_px, cfg.max_residual_bl * _length_px(shape, fit.x, cameras))
+    if not (iou >= cfg.min_iou and np.isfinite(res) and res <= max_res
             and worst_wing >= cfg.min_wing_precision):
         raise RecordingError(
             f"automatic initialization failed: the best pose found overlaps the masks by "
             f"{iou:.2f} (at least {cfg.min_iou} expected), its edges are {res:.2f} px off (at "
-            f"most {cfg.max_residual_px}) and {100 * worst_wing:.0f} % of a wing lies on the "
+            f"most {max_res:.2f}) and {100 * worst_wing:.0f} % of a wing lies on the "
             f"wing pixels (at least {100 * cfg.min_wing_precision:.0f} %); give init points "
             "(init_points.csv)")
     return AutoInitResult(fit.x, shape, iou, res, prec)
