@@ -214,14 +214,12 @@ def test_grow_body_adds_to_every_radius_and_to_both_ends():
 def test_a_thinned_body_is_grown_back_to_the_edges(tmp_path):
     """A shape thinner than the animal (as one fitted to body masks is) is grown by the
     median offset of registration's body edges, to about the animal's own width."""
-    from flytrack.autoinit import _Search
-    from flytrack.filter import FilterConfig
-    from flytrack.shape_fit import grow_body
+    from flytrack.shape_fit import grow_body, match_body_to_edges
 
     rec, targets, truth, true_shape = _first_frame(tmp_path, seed=8, noise=0.004)
     thin = grow_body(true_shape, -0.03)  # 30 um thinner and shorter: about 1 px here
-    search = _Search(rec.cameras, targets, AutoInitConfig(), FilterConfig(), None)
-    grown = search.edge_matched(thin, truth)
+    grown, px = match_body_to_edges(thin, truth, rec.cameras, targets)
+    assert px > 0.3  # the edges lie outside the thinned body
     width = lambda sh: float(np.mean(np.asarray(sh.body_radius)[1:-1]))  # noqa: E731
     assert abs(width(grown) - width(true_shape)) < 0.4 * abs(width(thin) - width(true_shape))
     assert abs(grown.length - true_shape.length) < 0.5 * abs(thin.length - true_shape.length)

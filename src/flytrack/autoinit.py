@@ -53,13 +53,14 @@ from scipy.spatial.transform import Rotation
 from .camera import triangulate
 from .errors import RecordingError
 from .filter import FilterConfig, mean_residual_px, update
+from .init import registration_model
 from .kernels import polygon_spans
 from .kinematics import wing_angles, wing_quaternion
 from .model import WING_SLICES, FlyModel, FlyShape, make_state, rotation_matrices
 from .recover import check_wings, mean_iou, part_masks, silhouette_iou
 from .register import register
 from .render import fill_projected
-from .shape_fit import fit_body_shape, fit_wing_scale, grow_body
+from .shape_fit import fit_body_shape, fit_wing_scale, match_body_to_edges
 
 __all__ = ["AutoInitConfig", "AutoInitResult", "auto_initialize", "body_axis"]
 
@@ -445,8 +446,6 @@ def _symmetric(x: np.ndarray, max_deg: float) -> bool:
 
 def _models(shape: FlyShape) -> tuple[FlyModel, FlyModel]:
     """The coarse model hypotheses are placed with, and the one registration refines."""
-    from .init import registration_model
-
     return FlyModel(shape, n_u=16, n_v=12, n_wing=24), registration_model(shape)
 
 
@@ -482,22 +481,13 @@ class _Search:
                                                    self.register_cfg))
 
     def edge_matched(self, shape: FlyShape, x: np.ndarray) -> FlyShape:
-        """The body grown (or thinned) by the median offset of registration's body edges at
-        x: a shape fitted to the body masks is thinner than the animal's edges (the blended
-        pixels at its outline are classed as appendage), and registration would pull the
-        pose to make up for it."""
-        from .init import registration_model
-
-        corr = register(registration_model(shape), x, self.cameras, self.targets,
-                        self.register_cfg)
-        body = corr.group == 0
-        if np.count_nonzero(body) < 20:
-            return shape
-        px = float(np.clip(np.median(corr.offset_px[body]), -self.cfg.max_grow_px,
-                           self.cfg.max_grow_px))
+        """:func:`~flytrack.shape_fit.match_body_to_edges` at x."""
+        shape, px = match_body_to_edges(shape, x, self.cameras, self.targets,
+                                        register_cfg=self.register_cfg,
+                                        max_px=self.cfg.max_grow_px)
         log.debug("body edges %.2f px outside the shape", px,
                   extra={"state": x, "stage": "edges"})
-        return grow_body(shape, px * float(np.median(corr.mm_per_px[body])))
+        return shape
 
     def judge(self, model: FlyModel, x: np.ndarray):
         """Silhouette overlap with the foreground, and how well each wing lies on it."""
@@ -578,9 +568,7 @@ class _Search:
         would turn the body to make a misplaced wing's pair symmetric."""
         cfg = self.cfg
         best, out = -np.inf, x
-        starts = [("as placed", x)] + [s for s in _restarts(x, cfg.hop_deg)
-                                       if s[0].endswith("mirrored")]
-        for name, y in starts:
+        for name, y in [("as placed", x), *_mirrored(x)]:
             if not _plausible(coarse, y, cfg):
                 continue
             iou, _ = self.judge(model, y)
@@ -615,14 +603,20 @@ class _Search:
         return iou, prec, fit, shape
 
 
-def _restarts(x: np.ndarray, hop_deg: float) -> list:
-    """Named starts near x: each wing mirrored onto the other side, each wing and both
-    turned about their spans by -hop and +hop."""
+def _mirrored(x: np.ndarray) -> list:
+    """Named starts: x with each wing mirrored onto the other side."""
     out = []
     for src, dst in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
         y = x.copy()
         y[WING_SLICES[dst]] = wing_quaternion(*wing_angles(x[WING_SLICES[src]], src), dst)
         out.append((f"{src} mirrored", y))
+    return out
+
+
+def _restarts(x: np.ndarray, hop_deg: float) -> list:
+    """Named starts near x: each wing mirrored onto the other side (:func:`_mirrored`), each
+    wing and both turned about their spans by -hop and +hop."""
+    out = _mirrored(x)
     for hop in (-hop_deg, hop_deg):
         for sides in (("left_wing",), ("right_wing",), ("left_wing", "right_wing")):
             y = x.copy()

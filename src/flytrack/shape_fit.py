@@ -16,11 +16,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
+from .init import registration_model
 from .model import FlyModel, FlyShape
+from .register import register
 from .render import bounding_box, fill_projected
 
-__all__ = ["ShapeFit", "body_iou", "fit_body_shape", "fit_wing_scale", "grow_body", "model_iou",
-           "reshape", "scale_wings"]
+__all__ = ["ShapeFit", "body_iou", "fit_body_shape", "fit_wing_scale", "grow_body",
+           "match_body_to_edges", "model_iou", "reshape", "scale_wings"]
 
 
 @dataclass
@@ -133,6 +135,22 @@ def grow_body(shape: FlyShape, d: float) -> FlyShape:
     k = max(extent + 2 * d, 0.5 * extent) / extent
     return reshape(replace(shape, **out), np.r_[np.log(k), np.zeros(len(shape.body_radius) - 2),
                                                0.0])
+
+
+def match_body_to_edges(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
+                        register_cfg=None, max_px: float = 2.0) -> tuple[FlyShape, float]:
+    """The shape with its body grown (or thinned) by the median offset (px, at most
+    ``max_px``) of registration's body edges at ``pose``, and that offset.
+
+    A shape fitted to the body masks is thinner than the edges registration finds (the
+    animal's blended outline pixels are classed as appendage), and registration then pulls
+    the pose off the animal to make up for it."""
+    corr = register(registration_model(shape), pose, cameras, targets, register_cfg)
+    body = corr.group == 0
+    if np.count_nonzero(body) < 20:
+        return shape, 0.0
+    px = float(np.clip(np.median(corr.offset_px[body]), -max_px, max_px))
+    return grow_body(shape, px * float(np.median(corr.mm_per_px[body]))), px
 
 
 def scale_wings(shape: FlyShape, k: float) -> FlyShape:
