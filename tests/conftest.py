@@ -20,7 +20,7 @@ def small_recording_master(tmp_path_factory):
     from flytrack.synth import SynthConfig, synthesize
 
     out = tmp_path_factory.mktemp("rec") / "small"
-    synthesize(out, SynthConfig(frames=24, size=128, fly_px=40.0, seed=11))
+    synthesize(out, SynthConfig(fly="model", frames=24, size=128, fly_px=40.0, seed=11))
     return out
 
 

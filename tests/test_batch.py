@@ -13,7 +13,7 @@ from flytrack.synth import SynthConfig, synthesize
 @pytest.fixture(scope="module")
 def three_recordings(tmp_path_factory):
     base = tmp_path_factory.mktemp("batch")
-    recs = [synthesize(base / f"take{i}", SynthConfig(frames=8, size=192, fly_px=60.0,
+    recs = [synthesize(base / f"take{i}", SynthConfig(fly="model", frames=8, size=192, fly_px=60.0,
                                                       seed=90 + i, masks=False))
             for i in range(3)]
     (recs[2] / "cam2" / "000004.png").write_bytes(b"not a png")  # a corrupt frame file

@@ -13,7 +13,7 @@ from helpers import run_cli as run
 def test_synth_then_info(tmp_path, capsys):
     code, out, _ = run(["synth", str(tmp_path / "r"), "--frames", "3", "--size", "64",
                         "--fly-px", "24", "--no-masks"], capsys)
-    assert code == 0 and "wrote 3 frames x 3 cameras" in out
+    assert code == 0 and "wrote 3 frames (voluntary, unlike fly, seed 0)" in out
     code, out, _ = run(["info", str(tmp_path / "r")], capsys)
     assert code == 0
     assert "3 frames at 6000 frames/s, 3 cameras" in out

@@ -19,7 +19,7 @@ from flytrack.synth import SynthConfig, synthesize
 
 
 def _first_frame(tmp_path, **kw):
-    rec_dir = synthesize(tmp_path / "rec", SynthConfig(frames=1, masks=False, **kw))
+    rec_dir = synthesize(tmp_path / "rec", SynthConfig(fly="model", frames=1, masks=False, **kw))
     rec = load_recording(rec_dir)
     targets = frame_targets(rec, 0)
     truth = read_pose_csv(rec_dir / "truth.csv")[0]

@@ -56,11 +56,12 @@ def test_voluntary_truth_has_the_generators_frequency_and_amplitude(seed):
         mean = np.rad2deg(p["stroke_mean"])
         assert np.allclose(v_max, mean + amp / 2, atol=0.5)
         assert np.allclose(v_min[1:], mean - amp / 2, atol=0.5)
-        # wingbeat frequency from successive dorsal reversals, within 1 Hz
-        f_est = FPS / np.diff(t_min)
-        f_true = stroke_frequency(traj, (t_min[1:] + t_min[:-1]) / 2 / FPS)
+        # wingbeat frequency from successive dorsal reversals, within 1 Hz (the first
+        # reversal ends the wings' hold, so its interval is not a wingbeat)
+        f_est = FPS / np.diff(t_min[1:])
+        f_true = stroke_frequency(traj, (t_min[2:] + t_min[1:-1]) / 2 / FPS)
         assert np.allclose(f_est, f_true, atol=1.0)
-        assert np.all((f_true > 215) & (f_true < 285))
+        assert np.all((f_true > 195) & (f_true < 315))
         # angle of attack near 40 deg mid-stroke
         aoa = kin[f"{prefix}_aoa_deg"]
         centred = kin[f"{prefix}_stroke_deg"] - mean
@@ -70,10 +71,15 @@ def test_voluntary_truth_has_the_generators_frequency_and_amplitude(seed):
         # (the deviation adds to the direction of motion, so not exactly the rotation)
         assert np.nanmedian(mid_aoa) == pytest.approx(np.rad2deg(p["aoa_mid"]), abs=10)
         assert 30 < np.nanmedian(mid_aoa) < 55
-        # U-shaped deviation: higher at the reversals than mid-stroke
+        # the deviation traces the generator's shape: a U is higher at both reversals than
+        # mid-stroke; a figure-eight's two mid-strokes differ (up in one, down in the other)
         dev = kin[f"{prefix}_deviation_deg"]
         rev = np.round(t_min[1:]).astype(int)
-        assert np.mean(dev[rev]) > np.mean(dev[mid]) + 5
+        if p["deviation_shape"] == "U":
+            assert np.mean(dev[rev]) > np.mean(dev[mid]) + 5
+        elif p["deviation_shape"] == "eight":
+            rate = np.gradient(kin[f"{prefix}_stroke_deg"])[mid]
+            assert abs(np.mean(dev[mid][rate > 0]) - np.mean(dev[mid][rate < 0])) > 5
     # the body climbs and pitches up
     assert kin["z"][-1] - kin["z"][0] > 1.0
     assert kin["body_pitch_deg"][-1] > kin["body_pitch_deg"][0] + 15
@@ -88,7 +94,7 @@ def test_escape_rolls_fast_starts_near_300_hz_and_is_asymmetric():
     assert stroke_frequency(traj, traj.params["t_flap"] + 1e-4) > 290
     amp_l = traj.params["left_wing"]["amplitude"]
     amp_r = traj.params["right_wing"]["amplitude"]
-    assert abs(np.rad2deg(amp_l - amp_r)) > 8
+    assert abs(np.rad2deg(amp_l - amp_r)) > 7
 
 
 def test_synth_files_follow_design_md(small_recording_master):

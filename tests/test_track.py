@@ -30,7 +30,7 @@ MODEL = FlyModel()
 def clean_recording(tmp_path_factory):
     """Noise-free, unblurred frames: registration at the truth must be near exact."""
     out = tmp_path_factory.mktemp("clean") / "rec"
-    synthesize(out, SynthConfig(frames=12, size=320, fly_px=80.0, seed=31, noise=0.0,
+    synthesize(out, SynthConfig(fly="model", frames=12, size=320, fly_px=80.0, seed=31, noise=0.0,
                                 motion_blur=False, defocus=False, masks=False))
     return out
 
@@ -38,7 +38,7 @@ def clean_recording(tmp_path_factory):
 @pytest.fixture(scope="module")
 def flight_recording(tmp_path_factory):
     out = tmp_path_factory.mktemp("flight") / "rec"
-    synthesize(out, SynthConfig(frames=48, size=320, fly_px=80.0, seed=32, masks=False))
+    synthesize(out, SynthConfig(fly="model", frames=48, size=320, fly_px=80.0, seed=32, masks=False))
     return out
 
 

@@ -36,22 +36,92 @@ def cli():
     """Automated 3D tracking of insect body and wing motion from multi-camera video."""
 
 
+def _parse_size(value: str | None) -> tuple[int, int] | None:
+    """``--size``: ``N`` (square) or ``WxH``."""
+    from .errors import InputError
+
+    if value is None:
+        return None
+    parts = value.lower().split("x")
+    try:
+        nums = [int(p) for p in parts]
+    except ValueError:
+        nums = []
+    if len(nums) not in (1, 2) or min(nums) < 1:
+        raise InputError(f"--size: expected N or WxH (pixels), got {value!r}")
+    return (nums[0], nums[-1])
+
+
+def _parse_frames(value: str | None) -> tuple[int | None, tuple[int, int] | None]:
+    """``--frames``: ``N`` (a count) or ``A:B`` (rows A to B-1 of a motion)."""
+    from .errors import InputError
+
+    if value is None:
+        return None, None
+    try:
+        if ":" in value:
+            a, b = (int(v) for v in value.split(":"))
+            if a < 0 or b <= a:
+                raise ValueError
+            return None, (a, b)
+        n = int(value)
+        if n < 1:
+            raise ValueError
+        return n, None
+    except ValueError:
+        raise InputError(f"--frames: expected a count N >= 1 or a range A:B, got "
+                         f"{value!r}") from None
+
+
+def _parse_up(value: str) -> tuple[float, float, float]:
+    from .errors import InputError
+
+    try:
+        up = tuple(float(v) for v in value.split(","))
+    except ValueError:
+        up = ()
+    if len(up) != 3 or not any(up):
+        raise InputError(f"--up: expected three numbers X,Y,Z not all zero, got {value!r}")
+    return up
+
+
 @cli.command()
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--scenario", type=click.Choice(["voluntary", "escape"]), default="voluntary",
-              show_default=True, help="Kind of take-off.")
-@click.option("--frames", type=click.IntRange(1, 100000), default=300, show_default=True)
+@click.option("--scenario", type=click.Choice(["voluntary", "escape", "takeoff"]),
+              default="voluntary", show_default=True,
+              help="Kind of take-off (takeoff: from folded wings).")
+@click.option("--motion", type=click.Path(path_type=Path), default=None,
+              help="Draw this motion (a table with pose.csv's columns) instead of a scenario.")
+@click.option("--calibration", type=click.Path(path_type=Path), default=None,
+              help="With --motion: the rig to see it through (any calibration flytrack reads).")
+@click.option("--pixel-origin", type=click.Choice(["top-left", "bottom-left"]),
+              default="top-left", show_default=True, help="Pixel origin of a DLT calibration.")
+@click.option("--up", "up_spec", default="0,0,1", show_default=True,
+              help="With --motion: the world direction opposite gravity, X,Y,Z.")
+@click.option("--body-length", type=click.FloatRange(0.1, 100.0), default=None,
+              help="With --motion: the fly's body length, head tip to tail tip, mm.")
+@click.option("--wing-length", type=click.FloatRange(0.1, 100.0), default=None,
+              help="With --motion: the wing's length, hinge to tip, mm.")
+@click.option("--frames", "frame_spec", default=None,
+              help="Number of frames (default 300), or rows A:B of the motion.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
-@click.option("--fps", type=click.FloatRange(min=1.0), default=6000.0, show_default=True)
+@click.option("--fps", type=click.FloatRange(min=1.0), default=None,
+              help="Frame rate [default: 6000, or the motion's own].")
 @click.option("--cameras", type=click.IntRange(2, 4), default=3, show_default=True)
-@click.option("--size", type=click.IntRange(32, 4096), default=512, show_default=True,
-              help="Image width and height in pixels.")
+@click.option("--size", "size_spec", default=None,
+              help="Image size in pixels, N or WxH [default: 512].")
 @click.option("--noise", type=click.FloatRange(0.0, 0.5), default=0.012, show_default=True,
               help="Sensor noise (standard deviation, fraction of white at the background).")
 @click.option("--blur/--no-blur", default=True, show_default=True,
               help="Motion blur over the 50 us shutter.")
 @click.option("--defocus/--no-defocus", default=True, show_default=True,
               help="Defocus as the fly leaves the focal plane.")
+@click.option("--legs/--no-legs", default=True, show_default=True, help="Draw legs.")
+@click.option("--pipette/--no-pipette", default=True, show_default=True,
+              help="Draw the glass pipette the fly starts from.")
+@click.option("--fly", type=click.Choice(["unlike", "model"]), default="unlike",
+              show_default=True,
+              help="Draw a fly unlike the tracker's model, or the model itself.")
 @click.option("--fly-px", type=click.FloatRange(min=5.0), default=90.0, show_default=True,
               help="Length of the fly in the images, pixels.")
 @click.option("--scale", "shape_scale", type=click.FloatRange(min=0.1), default=1.0,
@@ -62,21 +132,60 @@ def cli():
               help="Start from a body orientation uniform over all rotations.")
 @click.option("--masks/--no-masks", default=True, show_default=True,
               help="Write the truth masks (truth_masks.h5).")
+@click.option("--no-init-points", is_flag=True, help="Do not write init_points.csv.")
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
-def synth(out, scenario, frames, seed, fps, cameras, size, noise, blur, defocus, fly_px,
-          shape_scale, proportions, random_orientation, masks, overwrite):
-    """Write a synthetic recording with ground truth into folder OUT."""
+def synth(out, scenario, motion, calibration, pixel_origin, up_spec, body_length, wing_length,
+          frame_spec, seed, fps, cameras, size_spec, noise, blur, defocus, legs, pipette, fly,
+          fly_px, shape_scale, proportions, random_orientation, masks, no_init_points,
+          overwrite):
+    """Write a synthetic recording with ground truth into folder OUT: a random take-off, or
+    a given --motion through a given --calibration."""
     from tqdm import tqdm
 
+    from .errors import InputError
     from .synth import SynthConfig, synthesize
 
-    cfg = SynthConfig(scenario=scenario, frames=frames, seed=seed, fps=fps, cameras=cameras,
-                      size=size, noise=noise, motion_blur=blur, defocus=defocus, fly_px=fly_px,
-                      shape_scale=shape_scale, proportions=proportions,
-                      orientation="random" if random_orientation else "upright", masks=masks)
-    with tqdm(total=frames, unit="frame", desc="synth", disable=None, leave=False) as bar:
+    count, frame_range = _parse_frames(frame_spec)
+    size = _parse_size(size_spec)
+    if (motion is None) != (calibration is None):
+        raise InputError("--motion and --calibration: expected both or neither, got "
+                         + ("--motion only" if motion is not None else "--calibration only"))
+    if motion is None:
+        if frame_range is not None:
+            raise InputError(f"--frames: a range A:B applies to --motion, got {frame_spec!r}")
+        if size is not None and size[0] != size[1]:
+            raise InputError(f"--size: the synthetic rig's images are square, got {size_spec!r}")
+        if up_spec != "0,0,1":
+            raise InputError(f"--up: applies to --motion (scenarios fly with +z up), got "
+                             f"{up_spec!r}")
+        for name, v in (("--body-length", body_length), ("--wing-length", wing_length)):
+            if v is not None:
+                raise InputError(f"{name}: applies to --motion (use --scale), got {v}")
+        cfg = SynthConfig(scenario=scenario, frames=count or 300, seed=seed, fps=fps or 6000.0,
+                          cameras=cameras, size=size[0] if size else 512, noise=noise,
+                          motion_blur=blur, defocus=defocus, fly_px=fly_px,
+                          shape_scale=shape_scale, proportions=proportions,
+                          orientation="random" if random_orientation else "upright",
+                          masks=masks, fly=fly, legs=legs, pipette=pipette,
+                          init_points=not no_init_points)
+    else:
+        if not motion.is_file():
+            raise InputError(f"--motion: {motion}: no such file")
+        if count is not None:
+            frame_range = (0, count)
+        cfg = SynthConfig(motion=str(motion), calibration=str(calibration),
+                          pixel_origin=pixel_origin, up=_parse_up(up_spec),
+                          body_length=body_length, wing_length=wing_length,
+                          frame_range=frame_range, seed=seed, fps=fps, image_size=size,
+                          noise=noise, motion_blur=blur, defocus=defocus, masks=masks, fly=fly,
+                          legs=legs, pipette=pipette, init_points=not no_init_points)
+    from .synth._recording import _plan_motion
+
+    n = _plan_motion(cfg).n if motion is not None else cfg.frames
+    with tqdm(total=n, unit="frame", desc="synth", disable=None, leave=False) as bar:
         path = synthesize(out, cfg, overwrite=overwrite, progress=bar.update)
-    click.echo(f"wrote {frames} frames x {cameras} cameras ({scenario}, seed {seed}) to {path}")
+    what = f"{motion.name} through {calibration.name}" if motion is not None else scenario
+    click.echo(f"wrote {n} frames ({what}, {fly} fly, seed {seed}) to {path}")
 
 
 @cli.command()
