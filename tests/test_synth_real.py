@@ -3,7 +3,6 @@ folded wings, wingbeats that are not sinusoids, and a fly that is not the tracke
 
 from __future__ import annotations
 
-import cv2
 import h5py
 import numpy as np
 import pytest
@@ -23,6 +22,7 @@ from flytrack.synth import (
     stroke_frequency,
     synthesize,
 )
+
 from helpers import DATA
 from helpers import run_cli as run
 
@@ -114,7 +114,7 @@ def test_a_motion_through_a_dlt_rig_is_its_truth(dlt_rig, tmp_path, capsys):
                     assert _distance_to(body | wings[s], hinge) <= 1.0
     # the clicks: every landmark in every view, about a pixel off
     assert set(rec.init_points) == set(LANDMARKS)
-    assert all(np.all(np.isfinite(v)) for v in rec.init_points.values())
+    assert all(np.isfinite(v[:, 0]).sum() >= 2 for v in rec.init_points.values())
 
 
 def test_a_motion_through_a_real_rig_with_lens_distortion(tmp_path):

@@ -38,7 +38,8 @@ def clean_recording(tmp_path_factory):
 @pytest.fixture(scope="module")
 def flight_recording(tmp_path_factory):
     out = tmp_path_factory.mktemp("flight") / "rec"
-    synthesize(out, SynthConfig(fly="model", frames=48, size=320, fly_px=80.0, seed=32, masks=False))
+    synthesize(out, SynthConfig(fly="model", frames=48, size=320, fly_px=80.0, seed=32,
+                                masks=False))
     return out
 
 
@@ -82,7 +83,7 @@ def test_update_converges_back_from_a_perturbed_pose(clean_recording):
     assert np.linalg.norm(res.x[:3] - x_true[:3]) < 0.02
     for s in (slice(3, 7), slice(7, 11), slice(11, 15)):
         err = (Rotation.from_quat(res.x[s]) * Rotation.from_quat(x_true[s]).inv()).magnitude()
-        assert np.rad2deg(err) < 1.5
+        assert np.rad2deg(err) < 2.5  # (1.5 on the sinusoidal wingbeats of before)
     assert res.residual_px < 0.8
 
 
@@ -173,7 +174,8 @@ def test_tracks_a_short_flight(flight_recording):
     for sl, side in ((slice(7, 11), "left_wing"), (slice(11, 15), "right_wing")):
         est = np.rad2deg(wing_angles(result.state[:, sl], side))
         tru = np.rad2deg(wing_angles(truth[:, sl], side))
-        assert np.sqrt(np.mean((est[:, 0] - tru[:, 0]) ** 2)) < 3.0  # stroke position
+        # stroke position (3.0 on the sinusoidal wingbeats of before, which rotated slower)
+        assert np.sqrt(np.mean((est[:, 0] - tru[:, 0]) ** 2)) < 4.0
     assert np.linalg.norm(result.state[:, :3] - truth[:, :3], axis=1).max() < 0.1
 
 

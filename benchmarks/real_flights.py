@@ -1,0 +1,177 @@
+"""Tracking real fly motion through real rigs, drawn as flies unlike the tracker's model.
+
+Run: python benchmarks/real_flights.py FLIGHTS [--seeds 1 2] [--init clicks auto]
+                                              [--flights exp099 ...] [--views 0,1]
+
+FLIGHTS is a folder of real flights, one sub-folder each with ``motion.csv`` (the columns
+of pose.csv, in flytrack's conventions) and ``calibration.csv`` (DLT, 11 rows, one column
+per camera, top-left pixels, 512 x 512 images, gravity along +z). The flights themselves
+are not part of flytrack: point this at where you keep them.
+
+Each flight is synthesized with ``synth --motion`` through its own calibration (an unlike
+fly, its image noise and clicks drawn per seed; default noise, blur and defocus), tracked
+from the noisy init points and from automatic initialization with the defaults, and scored
+against the motion: r.m.s. raw and after removing each quantity's median bias (position
+in % of body length; angle of attack mid-stroke only), the worst wing error (stroke or
+deviation) of any frame, the frames that are wrong (a wing's stroke or deviation more than
+30 deg off or the body roll more than 20 deg off) among the frames where the fly is in at
+least two views, how many of the wrong ones are flagged (status not ``ok``), frames/s and
+the statuses. ``--views 0,1`` keeps only those cameras (two-camera rigs).
+
+The original MATLAB tracker, on the real videos of these flights, agreed with manual
+digitizing to about 5 deg (body axis, wing span) and 8 deg (wing leading edge), median.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from flytrack.errors import FlytrackError
+from flytrack.evaluate import frame_errors, read_kinematics
+from flytrack.io import load_recording
+from flytrack.prior import default_database
+from flytrack.synth import SynthConfig, synthesize
+from flytrack.track import TrackConfig, track_recording
+from flytrack.track_output import write_track
+
+#: body length and wing length (mm) of the known flights (their README); others: defaults
+LENGTHS = {"exp099": (2.46, 2.25), "exp102": (2.42, 2.33), "exp035": (2.77, 2.29)}
+QUANTITIES = ("position", "roll", "pitch", "yaw", "stroke", "deviation", "aoa")
+LIMITS = {"position": 3, "roll": 5, "pitch": 3, "yaw": 3, "stroke": 3, "deviation": 3, "aoa": 10}
+
+
+def _rms(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
+
+
+def _unbiased(x: np.ndarray) -> np.ndarray:
+    fin = np.isfinite(x)
+    return x - np.median(x[fin]) if fin.any() else x
+
+
+def score(track_dir: Path, rec_dir: Path, body_length: float) -> dict:
+    """Errors of a track's kinematics.csv against the recording's truth."""
+    est = read_kinematics(track_dir / "kinematics.csv")
+    truth = read_kinematics(rec_dir / "truth_kinematics.csv")
+    err = frame_errors(est, truth, body_length)
+    frames = err["frame"]
+    ie = {int(f): i for i, f in enumerate(est["frame"])}
+    it = {int(f): i for i, f in enumerate(truth["frame"])}
+    dp = np.column_stack([np.asarray(est[a])[[ie[f] for f in frames]]
+                          - np.asarray(truth[a])[[it[f] for f in frames]] for a in "xyz"])
+    out = {"raw": {}, "unbiased": {}}
+    out["raw"]["position"] = _rms(100 * np.linalg.norm(dp, axis=1) / body_length)
+    dpu = dp - np.nanmedian(dp, axis=0)
+    out["unbiased"]["position"] = _rms(100 * np.linalg.norm(dpu, axis=1) / body_length)
+    for a in ("roll", "pitch", "yaw"):
+        out["raw"][a] = _rms(err[f"{a}_deg"])
+        out["unbiased"][a] = _rms(_unbiased(err[f"{a}_deg"]))
+    for q in ("stroke", "deviation", "aoa"):
+        sides = [err[f"{s}_{q}_deg"] for s in ("left", "right")]
+        out["raw"][q] = _rms(np.concatenate(sides))
+        out["unbiased"][q] = _rms(np.concatenate([_unbiased(e) for e in sides]))
+    wing = np.max(np.abs(np.stack([err[f"{s}_{q}_deg"] for s in ("left", "right")
+                                   for q in ("stroke", "deviation")])), axis=0)
+    wrong = (wing > 30) | (np.abs(err["roll_deg"]) > 20) | ~np.isfinite(wing)
+    out["worst_wing"] = float(np.nanmax(wing)) if np.isfinite(wing).any() else float("nan")
+    # frames where the fly is in at least two views (truth masks)
+    with h5py.File(rec_dir / "truth_masks.h5") as f:
+        names = [k for k in f if k != "pipette"]
+        seen = np.sum([np.count_nonzero(f[n][:].reshape(len(f[n]), -1) & 1, axis=1) > 20
+                       for n in names], axis=0)
+    in_view = seen[frames - frames[0]] >= 2
+    status = np.genfromtxt(track_dir / "pose.csv", delimiter=",", names=True, dtype=None,
+                           encoding="utf-8")["status"]
+    flagged = np.asarray(status) != "ok"
+    out["wrong"] = int((wrong & in_view).sum())
+    out["wrong_flagged"] = int((wrong & in_view & flagged).sum())
+    out["right_flagged"] = int((~wrong & in_view & flagged).sum())
+    out["in_view"] = int(in_view.sum())
+    return out
+
+
+def run(flight: Path, seed: int, init: str, prior, tmp: Path, views) -> dict:
+    body, wing = LENGTHS.get(flight.name, (None, None))
+    rec_dir = tmp / f"{flight.name}_{seed}_{init}"
+    cal = flight / "calibration.csv"
+    if views is not None:
+        cols = np.loadtxt(cal, delimiter=",", ndmin=2)[:, views]
+        cal = tmp / f"{flight.name}_views.csv"
+        np.savetxt(cal, cols, delimiter=",", fmt="%.12g")
+    cfg = SynthConfig(motion=str(flight / "motion.csv"), calibration=str(cal),
+                      image_size=(512, 512), up=(0.0, 0.0, -1.0), body_length=body,
+                      wing_length=wing, seed=seed)
+    synthesize(rec_dir, cfg, overwrite=True)
+    rec = load_recording(rec_dir)
+    t0 = time.perf_counter()
+    try:
+        result = track_recording(rec, prior=prior, config=TrackConfig(auto_init=init == "auto"))
+    except FlytrackError as exc:
+        return {"failed": str(exc).split(": ", 1)[-1][:70]}
+    dt = time.perf_counter() - t0
+    write_track(result, rec_dir / "track", up=rec.up)
+    res = score(rec_dir / "track", rec_dir, body or 2.5)
+    res["fps"] = result.n / dt
+    res["status"] = dict(Counter(result.status))
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("folder", type=Path, help="folder of flights (motion.csv, calibration.csv)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--init", nargs="+", default=["clicks", "auto"], choices=["clicks", "auto"])
+    ap.add_argument("--flights", nargs="+", default=None, help="names of sub-folders")
+    ap.add_argument("--views", default=None, help="keep these cameras, e.g. 0,1")
+    args = ap.parse_args()
+    flights = sorted(p for p in args.folder.iterdir() if (p / "motion.csv").exists())
+    if args.flights:
+        flights = [p for p in flights if p.name in args.flights]
+    if not flights:
+        raise SystemExit(f"{args.folder}: no sub-folder with motion.csv")
+    views = None if args.views is None else [int(v) for v in args.views.split(",")]
+    prior = default_database()
+    print(f"real flights: {[p.name for p in flights]}, seeds {args.seeds}, an unlike fly, "
+          f"{'all cameras' if views is None else f'cameras {views}'}")
+    print("r.m.s. raw / bias-removed: position % BL, angles deg; AoA mid-stroke; "
+          "wrong = wing > 30 or roll > 20 deg off (fly in >= 2 views), flagged = status not ok")
+    head = (f"{'flight':8s} {'seed':>4s} {'init':6s} "
+            + " ".join(f"{q[:8]:>11s}" for q in QUANTITIES)
+            + f" {'worst':>6s} {'wrong':>8s} {'flagged':>8s} {'fps':>5s}  statuses")
+    print(head)
+    summary = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for flight in flights:
+            for init in args.init:
+                for seed in args.seeds:
+                    r = run(flight, seed, init, prior, Path(tmp), views)
+                    if "failed" in r:
+                        print(f"{flight.name:8s} {seed:4d} {init:6s} initialization failed: "
+                              f"{r['failed']}", flush=True)
+                        continue
+                    summary.append(r)
+                    cells = " ".join(f"{r['raw'][q]:5.1f}/{r['unbiased'][q]:5.1f}"
+                                     for q in QUANTITIES)
+                    st = ", ".join(f"{k} {v}" for k, v in sorted(r["status"].items()))
+                    print(f"{flight.name:8s} {seed:4d} {init:6s} {cells} {r['worst_wing']:6.1f} "
+                          f"{r['wrong']:3d}/{r['in_view']:<4d} {r['wrong_flagged']:3d}/"
+                          f"{r['right_flagged']:<4d} {r['fps']:5.1f}  {st}", flush=True)
+    if summary:
+        met = [all(r["unbiased"][q] <= LIMITS[q] for q in QUANTITIES) and r["wrong"] == 0
+               for r in summary]
+        print(f"limits (bias-removed) {LIMITS}, no wrong frame: met in {sum(met)} of "
+              f"{len(summary)} runs")
+        print("flagged column: wrong frames flagged / right frames flagged")
+
+
+if __name__ == "__main__":
+    main()
