@@ -558,7 +558,15 @@ def info(recording):
     click.echo(f"{rec.path}: {rec.n_frames} frames at {rec.fps:g} frames/s, "
                f"{len(rec.cameras)} cameras, pixel origin {rec.pixel_origin}")
     for cam, src, bg in zip(rec.cameras, rec.frames, rec.background_files, strict=True):
-        click.echo(f"  {cam!r} frames {src.shape[1]}x{src.shape[0]} {src.dtype}"
+        extra = ""
+        if getattr(src, "effective_bits", None):
+            extra += f", {src.effective_bits} effective bits"
+        if getattr(src, "fps", None):
+            extra += f", recorded at {src.fps:g} frames/s"
+        if hasattr(src, "trigger_frames"):
+            tf = src.trigger_frames
+            extra += f", frames {tf[0]}..{tf[-1]} from the trigger"
+        click.echo(f"  {cam!r} frames {src.shape[1]}x{src.shape[0]} {src.dtype}{extra}"
                    f"{'' if bg is None else ', background ' + bg.name}")
     if rec.init_points is not None:
         from .camera import triangulate

@@ -257,13 +257,18 @@ def open_frames(spec: str, base: Path, *, context: str) -> FrameSource:
         return MultiPageTiff(path)
     from .sources import MRAW_SUFFIXES, VIDEO_SUFFIXES, MrawFile, VideoFile
 
+    if suffix == ".cine":
+        from .cine import CineFile
+
+        return CineFile(path)
     if suffix in MRAW_SUFFIXES:
         return MrawFile(path)
     if suffix in VIDEO_SUFFIXES:
         return VideoFile(path)
     raise RecordingError(
         f"{context}: frames {spec!r}: expected an image glob, a multi-page TIFF, a Photron "
-        f".mraw/.cih/.cihx or a video file, got a {path.suffix or 'suffix-less'} file"
+        f".mraw/.cih/.cihx, a Phantom .cine or a video file, got a "
+        f"{path.suffix or 'suffix-less'} file"
     )
 
 

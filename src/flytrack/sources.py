@@ -11,8 +11,7 @@
   frame, so random access is exact even where FFmpeg's seeking is not. A lossy codec is
   warned about: compression artefacts move silhouette edges, which tracking measures.
 
-Phantom ``.cine`` is not read: no maintained reader under a licence compatible with ours
-was found among the packages this project may use, and none is written here yet.
+Phantom ``.cine`` files are read by :mod:`flytrack.cine`.
 """
 
 from __future__ import annotations
