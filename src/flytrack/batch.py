@@ -82,7 +82,8 @@ def track_one(recording: str, out_dir: str, options: dict) -> dict:
         result = track_recording(rec, prior=_PRIORS[key], config=TrackConfig(read_workers=0))
         if tmp.exists():
             shutil.rmtree(tmp)
-        write_track(result, tmp, up=rec.up, options={"batch": True, **options},
+        write_track(result, tmp, up=rec.up, options={"batch": True, **options,
+                                                     "recording": str(rec.path.resolve())},
                     inputs=recording_checksums(rec.path))
         row["frames"] = result.n
         res = np.asarray(result.residual_px, float)

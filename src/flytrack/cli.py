@@ -254,7 +254,8 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
     seconds = time.perf_counter() - t0
     options = {"frames": f"{frames.start}:{frames.stop}", "prior": [str(p) for p in prior_files]
                or ("none" if no_prior else "default"),
-               "init": "auto" if auto_init or rec.init_points is None else "init points"}
+               "init": "auto" if auto_init or rec.init_points is None else "init points",
+               "recording": str(rec.path.resolve())}
     paths = write_track(result, output, up=rec.up, options=options, overwrite=overwrite,
                         inputs=recording_checksums(rec.path))
     return result, paths, seconds
@@ -609,6 +610,33 @@ def sheet(recording, output, frame_list, tile, overwrite):
                          f"{frame_list!r}")
     write_contact_sheet(rec, frames, output, tile=tile)
     click.echo(f"wrote {output}")
+
+
+@cli.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--nwb", "nwb_file", type=click.Path(path_type=Path), required=True,
+              help="NWB file to write (FILE.nwb).")
+@click.option("--recording", type=click.Path(path_type=Path), default=None,
+              help="The recording the track was made from [default: the one it names].")
+@click.option("--session-description", default=None, help="NWB session description.")
+@click.option("--subject-id", default=None, help="NWB subject id of the fly.")
+@click.option("--subject-age", default="P0D/", show_default=True,
+              help="The fly's age, ISO 8601 (P3D: 3 days; P0D/: unknown).")
+@click.option("--subject-sex", type=click.Choice(["F", "M", "U", "O"]), default="U",
+              show_default=True, help="The fly's sex (U: unknown).")
+@click.option("--species", default="Drosophila melanogaster", show_default=True,
+              help="The fly's species (Latin binomial).")
+@click.option("--overwrite", is_flag=True, help="Replace the NWB file if it exists.")
+def export(out, nwb_file, recording, session_description, subject_id, subject_age, subject_sex,
+           species, overwrite):
+    """Export the track in folder OUT as a Neurodata Without Borders (NWB) file."""
+    from .nwb import export_nwb
+
+    path = export_nwb(out, nwb_file, recording=recording,
+                      session_description=session_description, subject_id=subject_id,
+                      subject_age=subject_age, subject_sex=subject_sex, species=species,
+                      overwrite=overwrite)
+    click.echo(f"wrote {path}")
 
 
 def main(argv=None):
