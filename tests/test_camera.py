@@ -243,8 +243,9 @@ def test_missing_dlt_file():
 def test_camera_validation():
     with pytest.raises(CalibrationError, match="proper rotation"):
         Camera(np.eye(3), -np.eye(3), np.zeros(3), 10, 10)
-    with pytest.raises(CalibrationError, match="positive focal"):
-        Camera(np.diag([-1.0, 1.0, 1.0]), np.eye(3), np.zeros(3), 10, 10)
+    with pytest.raises(CalibrationError, match="fy positive"):
+        Camera(np.diag([1.0, -1.0, 1.0]), np.eye(3), np.zeros(3), 10, 10)
+    assert Camera(np.diag([-1.0, 1.0, 1.0]), np.eye(3), np.zeros(3), 10, 10).mirrored
     with pytest.raises(InputError, match=r"shape \(3,\), got shape \(2,\)"):
         Camera(np.eye(3), np.eye(3), np.zeros(2), 10, 10)
     with pytest.raises(CalibrationError, match="height a positive whole number"):
@@ -260,3 +261,34 @@ def test_too_few_or_degenerate_correspondences():
     cam = look_at_camera([0, -100, 50])
     with pytest.raises(CalibrationError, match="general position"):
         estimate_projection(Xp, cam.project(Xp))
+
+
+def test_a_mirrored_dlt_camera_sees_the_volume_in_front():
+    """A view through a mirror (its DLT's left 3x3 block left-handed): the camera keeps the
+    calibrated volume (the origin) in front, projects exactly as the DLT, and gives the
+    pixel's true size there, though its K is far from a physical pinhole's."""
+    cam = look_at_camera([0.0, -200.0, 30.0], size=(512, 512))
+    flip = np.diag([-1.0, 1.0, 1.0])  # the image mirrored left-right about column 0
+    P = flip @ cam.P
+    P = P / P[2, 3]
+    mirror = camera_from_projection(P, 512, 512, "m")
+    assert mirror.mirrored and np.linalg.det(mirror.R) > 0
+    X = np.random.default_rng(3).uniform(-2, 2, (20, 3))
+    assert np.all(mirror.depth(X) > 0)
+    assert np.allclose(mirror.project(X), (flip[:2, :2] @ cam.project(X).T).T, atol=1e-6)
+    assert np.allclose(mirror.mm_per_px(X), cam.mm_per_px(X), rtol=1e-6)
+    n, m = mirror.rays(mirror.project(X))
+    assert np.allclose(point_ray_distance(X, n, m), 0.0, atol=1e-6)
+
+
+@given(st.floats(-300.0, 300.0), st.floats(-300.0, 300.0))
+def test_pixel_size_is_the_projections_local_scale(du, dv):
+    """mm_per_px equals the inverse geometric mean of the projection's local scales
+    (finite differences), also with the principal point far from the image."""
+    K = np.array([[1500.0, 0.0, 255.5 + 20 * du], [0.0, 1400.0, 255.5 + 20 * dv], [0, 0, 1.0]])
+    cam = Camera(K, np.eye(3), np.array([0.0, 0.0, 100.0]), 512, 512)
+    X = np.array([0.3, -0.2, 1.0])
+    J = np.stack([(cam.project(X + 1e-4 * e) - cam.project(X - 1e-4 * e)) / 2e-4
+                  for e in np.eye(3)], axis=1)
+    sv = np.linalg.svd(J, compute_uv=False)
+    assert float(cam.mm_per_px(X)) == pytest.approx(1.0 / np.sqrt(sv[0] * sv[1]), rel=1e-5)

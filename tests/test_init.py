@@ -237,6 +237,8 @@ def test_the_residual_limit_grows_with_the_fly_in_pixels():
     q = np.array([0.0, 0.0, 0.0, 1.0])
     x = make_state(np.array([1.0, 0.0, 20.0]), q, q, q)  # 120 mm in front of the camera
     shape = FlyShape()
-    assert _length_px(shape, x, [cam]) == pytest.approx(shape.length * 800.0 / 120.0)
+    # (off the axis by 1 in 120, the projection's local scale is larger by 3.5e-5)
+    assert _length_px(shape, x, [cam]) == pytest.approx(shape.length * 800.0 / 120.0, rel=1e-4)
     big = Camera(K * [[2], [2], [1]], np.eye(3), np.array([0.0, 0.0, 100.0]), 1024, 1024, "b")
-    assert _length_px(shape, x, [cam, big]) == pytest.approx(1.5 * _length_px(shape, x, [cam]))
+    assert _length_px(shape, x, [cam, big]) == pytest.approx(1.5 * _length_px(shape, x, [cam]),
+                                                             rel=1e-4)

@@ -629,8 +629,8 @@ def _restarts(x: np.ndarray, hop_deg: float) -> list:
 
 def _length_px(shape: FlyShape, x: np.ndarray, cameras) -> float:
     """The body's length in pixels where it is, seen side on (mean over the views)."""
-    px = [shape.length * cam.K[0, 0] / d for cam in cameras
-          if (d := float(cam.depth(x[:3]))) > 0]
+    px = [shape.length / float(cam.mm_per_px(x[:3])) for cam in cameras
+          if float(cam.depth(x[:3])) > 0]
     return float(np.mean(px)) if px else 0.0
 
 

@@ -56,7 +56,9 @@ class Camera:
     Parameters
     ----------
     K : (3, 3) array
-        Intrinsic matrix, ``K[2, 2] == 1``, positive focal lengths.
+        Intrinsic matrix, ``K[2, 2] == 1``, positive ``fy``; a negative ``fx`` is a mirrored
+        view (a camera that films through a mirror, or whose image is flipped left-right),
+        which DLT calibrations of such rigs describe.
     R : (3, 3) array
         Rotation world -> camera (a proper rotation).
     t : (3,) array
@@ -94,10 +96,10 @@ class Camera:
                 f"Expected camera {self.name!r} K upper triangular with K[2,2] = 1, "
                 f"got {K.tolist()}"
             )
-        if K[0, 0] <= 0 or K[1, 1] <= 0:
+        if K[0, 0] == 0 or K[1, 1] <= 0:
             raise CalibrationError(
-                f"Expected camera {self.name!r} positive focal lengths, "
-                f"got fx={K[0, 0]:g}, fy={K[1, 1]:g}"
+                f"Expected camera {self.name!r} focal lengths fx non-zero (negative: mirrored) "
+                f"and fy positive, got fx={K[0, 0]:g}, fy={K[1, 1]:g}"
             )
         orth = np.abs(R @ R.T - np.eye(3)).max()
         if orth > 1e-6 or np.linalg.det(R) < 0:
@@ -137,6 +139,36 @@ class Camera:
     @property
     def has_distortion(self) -> bool:
         return bool(self.dist)
+
+    def mm_per_px(self, points_world: np.ndarray) -> np.ndarray:
+        """The size (mm) of one pixel at world points (...,) -> (...): the inverse of the
+        geometric mean of the projection's two scales there, ``det(J J^T)^(1/4)`` with J
+        the 2 x 3 Jacobian of the pixel by the camera-frame point (lens distortion left
+        out). For a camera looking at the point along its axis this is ``depth / f``; it
+        stays right where a DLT's K is ill-conditioned (a principal point far outside the
+        image, a mirrored view)."""
+        Xc = self.to_camera(points_world)
+        x = Xc @ self.K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ideal = x[..., :2] / x[..., 2:3]
+        return self.mm_per_px_at(ideal, Xc[..., 2])
+
+    def mm_per_px_at(self, ideal_px: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """:meth:`mm_per_px` of points given by their ideal (undistorted) pixels (..., 2)
+        and depths (...)."""
+        K = self.K
+        a = ideal_px[..., 0] - K[0, 2]
+        b = ideal_px[..., 1] - K[1, 2]
+        fx, sk, fy = K[0, 0], K[0, 1], K[1, 1]
+        j11 = fx * fx + sk * sk + a * a
+        j12 = sk * fy + a * b
+        j22 = fy * fy + b * b
+        return depth / (j11 * j22 - j12 * j12) ** 0.25
+
+    @property
+    def mirrored(self) -> bool:
+        """Whether the view is a mirror image (``fx < 0``)."""
+        return bool(self.K[0, 0] < 0)
 
     def distort(self, ideal: np.ndarray) -> np.ndarray:
         """Ideal (pinhole) pixels (..., 2) -> recorded pixels, through the lens distortion."""
@@ -390,11 +422,15 @@ def projection_from_dlt(coefficients: np.ndarray) -> np.ndarray:
     return np.append(L, 1.0).reshape(3, 4)
 
 
-def camera_from_projection(P: np.ndarray, width: int, height: int, name: str = "cam") -> Camera:
+def camera_from_projection(P: np.ndarray, width: int, height: int, name: str = "cam",
+                           *, front=(0.0, 0.0, 0.0)) -> Camera:
     """Decompose ``P = s K [R | t]`` by RQ decomposition into a :class:`Camera`.
 
-    The sign of the scale is chosen so that R is a proper rotation and the diagonal of K
-    positive; K is normalised to ``K[2, 2] = 1``.
+    ``P`` and ``-P`` project alike; of the two, the camera is the one that sees the point
+    ``front`` (default the world origin, which calibrations place in the volume they
+    calibrate) in front of it. When that needs a left-handed ``M = P[:, :3]`` (det < 0),
+    the view is a mirror image and ``K[0, 0]`` is negative; else K has a positive diagonal.
+    R is always a proper rotation; K is normalised to ``K[2, 2] = 1``.
     """
     P = _as_matrix(P, (3, 4), "projection matrix P")
     M = P[:, :3]
@@ -403,13 +439,18 @@ def camera_from_projection(P: np.ndarray, width: int, height: int, name: str = "
             f"Expected camera {name!r} projection matrix with an invertible left 3x3 block, "
             "got a singular one"
         )
-    if np.linalg.det(M) < 0:
+    w = float(P[2] @ np.r_[np.asarray(front, float), 1.0])
+    if w < 0:  # the sign of P that puts ``front`` at a positive third coordinate
         P = -P
         M = P[:, :3]
     K, R = scipy.linalg.rq(M)
     S = np.diag(np.sign(np.diag(K)))
     K = K @ S
     R = S @ R
+    if np.linalg.det(R) < 0:  # a mirror image: the u axis reversed, R proper
+        F = np.diag([-1.0, 1.0, 1.0])
+        K = K @ F
+        R = F @ R
     scale = K[2, 2]
     K = K / scale
     t = np.linalg.solve(K, P[:, 3]) / scale
