@@ -29,8 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import RecordingError
-from .io import FrameSource
-from .sources import unpack_12bit
+from .sources import CameraFile, unpack_12bit
 
 __all__ = ["CineFile", "CINE_SUFFIXES", "unpack_10bit"]
 
@@ -59,7 +58,7 @@ def unpack_10bit(raw: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return out.reshape(shape)
 
 
-class CineFile(FrameSource):
+class CineFile(CameraFile):
     """A Phantom ``.cine`` recording, grey, read lazily by frame.
 
     Attributes: ``fps`` (the recorded frame rate), ``first_image_no`` (the first frame's
@@ -155,13 +154,6 @@ class CineFile(FrameSource):
     def trigger_frames(self) -> np.ndarray:
         """Every frame's number relative to the trigger (0 at the trigger)."""
         return self.first_image_no + np.arange(self._n)
-
-    @property
-    def max_value(self) -> float:
-        return float(2 ** self.effective_bits - 1)
-
-    def __len__(self) -> int:
-        return self._n
 
     def __getitem__(self, index: int) -> np.ndarray:
         k = self._check_index(index)

@@ -25,8 +25,8 @@ import numpy as np
 from .errors import RecordingError
 from .io import FrameSource
 
-__all__ = ["LOSSLESS_CODECS", "MRAW_SUFFIXES", "VIDEO_SUFFIXES", "MrawFile", "VideoFile",
-           "unpack_12bit"]
+__all__ = ["CameraFile", "LOSSLESS_CODECS", "MRAW_SUFFIXES", "VIDEO_SUFFIXES", "MrawFile",
+           "VideoFile", "unpack_12bit"]
 
 MRAW_SUFFIXES = {".mraw", ".cih", ".cihx"}
 VIDEO_SUFFIXES = {".avi", ".mov", ".mp4", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv", ".webm"}
@@ -57,7 +57,22 @@ def _find_pair(path: Path) -> tuple[Path, Path]:
     return path, data
 
 
-class MrawFile(FrameSource):
+class CameraFile(FrameSource):
+    """A high-speed camera's own file of ``_n`` frames whose full white is its effective bit
+    depth (``effective_bits``), not its container's."""
+
+    _n: int
+    effective_bits: int
+
+    @property
+    def max_value(self) -> float:
+        return float(2 ** self.effective_bits - 1)
+
+    def __len__(self) -> int:
+        return self._n
+
+
+class MrawFile(CameraFile):
     """A Photron FASTCAM recording (``.mraw`` with ``.cih``/``.cihx``), read lazily."""
 
     def __init__(self, path: str | Path):
@@ -93,13 +108,6 @@ class MrawFile(FrameSource):
                 f"({self._n * self._frame_bytes} bytes), the file has {size}: truncated?")
         self._map = np.memmap(data, dtype=np.uint8, mode="r",
                               shape=(self._n * self._frame_bytes,))
-
-    @property
-    def max_value(self) -> float:
-        return float(2 ** self.effective_bits - 1)
-
-    def __len__(self) -> int:
-        return self._n
 
     def __getitem__(self, index: int) -> np.ndarray:
         k = self._check_index(index)
