@@ -129,3 +129,21 @@ def test_sheet_and_option_errors(small_recording, tmp_path, capsys):
     afile.write_text("x")
     code, _, err = run(["track", str(small_recording), "-o", str(afile)], capsys)
     assert code == 2 and "expected a folder for the outputs, got a file" in err
+
+
+def test_a_blank_frame_in_one_view_is_reported_with_its_camera_and_frame(small_recording,
+                                                                         tmp_path, capsys):
+    import json
+
+    import cv2
+
+    blank = small_recording / "cam2" / "000003.png"
+    cv2.imwrite(str(blank), np.zeros(cv2.imread(str(blank), 0).shape, np.uint8))
+    code, _, err = run(["track", str(small_recording), "-o", str(tmp_path / "t"), "--frames",
+                        "0:6"], capsys)
+    assert code == 0
+    lines = [ln for ln in err.splitlines() if "unusable" in ln]
+    assert len(lines) == 1 and "'cam2'" in lines[0] and "1 frame (3)" in lines[0]
+    notes = json.loads((tmp_path / "t" / "summary.json").read_text())["unusable_views"]
+    assert notes == [{"camera": "cam2", "frame": 3, "why": notes[0]["why"]}]
+    assert "no foreground" in notes[0]["why"]

@@ -125,6 +125,7 @@ def run_kinematics(out: str | Path, *, fps: float | None = None, up=None,
                              "wing_cutoff_hz": wing_cutoff_hz,
                              "body_cutoff_hz": body_cutoff_hz} if smooth else None)
     summary["warnings"] = messages
+    summary["unusable_views"] = _view_notes(out)
     write_table(out / "kinematics.csv", KINEMATICS_COLUMNS, kin)
     table = {c: np.array([r[c] for r in strokes], dtype=object if c == "wing" else None)
              for c in STROKE_COLUMNS}
@@ -134,6 +135,31 @@ def run_kinematics(out: str | Path, *, fps: float | None = None, up=None,
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
     _write_kinematics_h5(out, kin, strokes, summary)
     return summary
+
+
+def _view_notes(out: Path) -> list:
+    """The views the tracker could not use, per frame (track.h5's ``view_notes``)."""
+    h5 = out / "track.h5"
+    if not h5.exists():
+        return []
+    import h5py
+
+    with h5py.File(h5, "r") as f:
+        return json.loads(f.attrs.get("view_notes", "[]"))
+
+
+def view_notes_lines(notes: list) -> list[str]:
+    """One line per camera summarising the frames in which it was unusable, and why."""
+    by_cam: dict = {}
+    for n in notes:
+        by_cam.setdefault(n["camera"], []).append(n)
+    out = []
+    for cam, ns in by_cam.items():
+        frames = [n["frame"] for n in ns]
+        shown = ", ".join(str(f) for f in frames[:8]) + (" ..." if len(frames) > 8 else "")
+        out.append(f"camera {cam!r} unusable in {len(frames)} frame"
+                   f"{'s' if len(frames) != 1 else ''} ({shown}): {ns[0]['why']}")
+    return out
 
 
 def file_checksum(path: str | Path) -> str:

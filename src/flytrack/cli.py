@@ -258,6 +258,9 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
                "recording": str(rec.path.resolve())}
     paths = write_track(result, output, up=rec.up, options=options, overwrite=overwrite,
                         inputs=recording_checksums(rec.path))
+    from .analysis import view_notes_lines
+
+    _echo_warnings(view_notes_lines(result.view_notes))
     return result, paths, seconds
 
 

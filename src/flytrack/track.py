@@ -109,6 +109,8 @@ class TrackResult:
     camera_names: list[str]
     timing: dict[str, float]
     message: str = ""
+    #: views unusable for a frame: {"camera", "frame", "why"}
+    view_notes: list = field(default_factory=list)
 
     @property
     def n(self) -> int:
@@ -209,6 +211,22 @@ def _fit_cost(upd) -> float:
     """How badly an update's final state fits: mean residual (px), inf without edges."""
     n = len(upd.corr)
     return upd.residual_px if n and np.isfinite(upd.residual_px) else np.inf
+
+
+def unusable_views(model: FlyModel, x: np.ndarray, cameras, targets) -> list[tuple[int, str]]:
+    """Views of a frame that the fit could not use although the fly is in them: (camera
+    index, why). The fly is in a view when its head, tail and wing tips at state x project
+    inside the image; the view is unusable when it has no foreground at all (a blank, dark
+    or corrupt frame, or a failed segmentation)."""
+    lm = model.landmarks(x)
+    pts = np.stack([lm[n] for n in ("head", "tail", "left_tip", "right_tip")])
+    out = []
+    for c, (cam, t) in enumerate(zip(cameras, targets, strict=True)):
+        inside = np.all(cam.depth(pts) > 0) and np.all(cam.in_image(cam.project(pts)))
+        if inside and t is None:
+            out.append((c, "no foreground where the fly projects (blank, dark or corrupt "
+                           "frame?)"))
+    return out
 
 
 def _body_turn_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -329,6 +347,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     dt = 1.0 / rec.fps
     Q = process_noise(cfg.filter, dt)
     states, covs, res, ncorr, ious, status, iters, used = [], [], [], [], [], [], [], []
+    view_notes = []
     # "segment" runs in its own thread, alongside the rest: "wait" is the tracker's wait for
     # frames read and segmented
     timing = {"wait": 0.0, "predict": 0.0, "register+update": 0.0, "quality": 0.0,
@@ -428,6 +447,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 rpx = upd.residual_px
                 bad = rpx > cfg.poor_residual_px or np.nanmean(iou) < cfg.poor_iou
                 st = "poor_fit" if bad else "ok"
+            for c, why in unusable_views(model, x, cams, targets):
+                view_notes.append({"camera": rec.camera_names[c], "frame": int(k), "why": why})
             timing["quality"] += time.perf_counter() - t3
             states.append(x)
             covs.append(P)
@@ -451,5 +472,5 @@ def track_recording(rec: Recording, *, frames: range | None = None,
         residual_px=np.asarray(res, float), correspondences=np.asarray(ncorr).reshape(-1, n_cam),
         iou=np.asarray(ious).reshape(-1, n_cam), status=status, iterations=np.asarray(iters),
         used_prior=np.asarray(used, bool), shape=shape if shape is not None else FlyShape(),
-        camera_names=rec.camera_names, timing=timing, message=message,
+        camera_names=rec.camera_names, timing=timing, message=message, view_notes=view_notes,
     )
