@@ -147,3 +147,35 @@ def test_a_blank_frame_in_one_view_is_reported_with_its_camera_and_frame(small_r
     notes = json.loads((tmp_path / "t" / "summary.json").read_text())["unusable_views"]
     assert notes == [{"camera": "cam2", "frame": 3, "why": notes[0]["why"]}]
     assert "no foreground" in notes[0]["why"]
+
+
+def test_overlay_draws_the_model_on_the_fly(small_recording, tmp_path, capsys):
+    import av
+    import cv2
+    import h5py
+
+    track = tmp_path / "t"
+    code, _, err = run(["track", str(small_recording), "-o", str(track), "--frames", "0:6"],
+                       capsys)
+    assert code == 0, err
+    code, _, err = run(["overlay", str(track), "--tile", "128"], capsys)
+    assert code == 0, err
+    with av.open(str(track / "overlay.mp4")) as c:
+        assert sum(1 for _ in c.decode(video=0)) == 6  # one video frame per tracked frame
+    code, _, err = run(["overlay", str(track), "--png", "-o", str(tmp_path / "png"),
+                        "--tile", "128"], capsys)
+    assert code == 0, err
+    with h5py.File(small_recording / "truth_masks.h5") as f:
+        for k in (0, 5):
+            img = cv2.imread(str(tmp_path / "png" / f"{k:06d}.png")).astype(int)
+            for c, name in enumerate(("cam1", "cam2", "cam3")):
+                view = img[22:22 + 128, 128 * c:128 * (c + 1)]
+                drawn = (np.abs(view[..., 0] - view[..., 2]) > 60)
+                drawn[:20, :60] = False  # the camera's name
+                near = cv2.dilate((f[name][k] > 0).astype(np.uint8), np.ones((5, 5))) > 0
+                assert drawn.sum() > 30
+                assert (drawn & near).sum() > 0.9 * drawn.sum()  # the outline lies on the fly
+    code, _, err = run(["overlay", str(track)], capsys)
+    assert code == 2 and "already exists" in err
+    code, _, err = run(["overlay", str(tmp_path / "nothing")], capsys)
+    assert code == 2 and err.count("\n") == 1 and "no track here" in err

@@ -642,6 +642,36 @@ def export(out, nwb_file, recording, session_description, subject_id, subject_ag
     click.echo(f"wrote {path}")
 
 
+@cli.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+              help="MP4 file (or, with --png, a folder) [default: OUT/overlay.mp4].")
+@click.option("--frames", "frame_spec", default=None, help="Frames A:B (B exclusive).")
+@click.option("--tile", type=click.IntRange(64, 2048), default=384, show_default=True,
+              help="Width of each view, pixels.")
+@click.option("--rate", type=click.FloatRange(1.0, 240.0), default=30.0, show_default=True,
+              help="Playback rate of the MP4, frames/s.")
+@click.option("--png", is_flag=True, help="Write PNG frames into a folder instead.")
+@click.option("--recording", type=click.Path(path_type=Path), default=None,
+              help="The recording the track was made from [default: the one it names].")
+@click.option("--overwrite", is_flag=True, help="Replace the output if it exists.")
+def overlay(out, output, frame_spec, tile, rate, png, recording, overwrite):
+    """Draw the fitted model on every view of the recording, frame by frame (OUT: a track)."""
+    from tqdm import tqdm
+
+    from .io import parse_frame_range
+    from .overlay import write_overlay
+
+    output = output or (out / ("overlay" if png else "overlay.mp4"))
+    frames = None
+    if frame_spec is not None:
+        frames = parse_frame_range(frame_spec, 10**9)
+    with tqdm(unit="frame", desc="overlay", disable=None, leave=False) as bar:
+        path = write_overlay(out, output, recording=recording, frames=frames, tile=tile,
+                             png=png, rate=rate, overwrite=overwrite, progress=bar.update)
+    click.echo(f"wrote {path}")
+
+
 def main(argv=None):
     """Entry point of the console script."""
     try:
