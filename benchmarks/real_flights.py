@@ -16,7 +16,8 @@ in % of body length; angle of attack mid-stroke only), the worst wing error (str
 deviation) of any frame, the frames that are wrong (a wing's stroke or deviation more than
 30 deg off or the body roll more than 20 deg off) among the frames where the fly is in at
 least two views, how many of the wrong ones are flagged (status not ``ok``), frames/s and
-the statuses. ``--views 0,1`` keeps only those cameras (two-camera rigs).
+the statuses, and the model/foreground overlap (IoU, mean over views and frames).
+``--views 0,1`` keeps only those cameras (two-camera rigs).
 
 The original MATLAB tracker, on the real videos of these flights, agreed with manual
 digitizing to about 5 deg (body axis, wing span) and 8 deg (wing leading edge), median.
@@ -120,6 +121,8 @@ def run(flight: Path, seed: int, init: str, prior, tmp: Path, views) -> dict:
     write_track(result, rec_dir / "track", up=rec.up)
     res = score(rec_dir / "track", rec_dir, body or 2.5)
     res["fps"] = result.n / dt
+    iou = np.asarray(result.iou, float)
+    res["iou"] = float(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan")
     res["status"] = dict(Counter(result.status))
     return res
 
@@ -146,7 +149,7 @@ def main() -> None:
           "wrong = wing > 30 or roll > 20 deg off (fly in >= 2 views), flagged = status not ok")
     head = (f"{'flight':8s} {'seed':>4s} {'init':6s} "
             + " ".join(f"{q[:8]:>11s}" for q in QUANTITIES)
-            + f" {'worst':>6s} {'wrong':>8s} {'flagged':>8s} {'fps':>5s}  statuses")
+            + f" {'worst':>6s} {'wrong':>8s} {'flagged':>8s} {'IoU':>5s} {'fps':>5s}  statuses")
     print(head)
     summary = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -164,7 +167,8 @@ def main() -> None:
                     st = ", ".join(f"{k} {v}" for k, v in sorted(r["status"].items()))
                     print(f"{flight.name:8s} {seed:4d} {init:6s} {cells} {r['worst_wing']:6.1f} "
                           f"{r['wrong']:3d}/{r['in_view']:<4d} {r['wrong_flagged']:3d}/"
-                          f"{r['right_flagged']:<4d} {r['fps']:5.1f}  {st}", flush=True)
+                          f"{r['right_flagged']:<4d} {r['iou']:5.2f} {r['fps']:5.1f}  {st}",
+                          flush=True)
     if summary:
         met = [all(r["unbiased"][q] <= LIMITS[q] for q in QUANTITIES) and r["wrong"] == 0
                for r in summary]

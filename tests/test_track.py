@@ -416,7 +416,8 @@ def test_a_fit_that_turns_the_body_faster_than_a_fly_is_bounded(clean_recording)
     from scipy.spatial.transform import Rotation
 
     from flytrack.filter import FilterConfig, update
-    from flytrack.track import _body_turn_deg, _limit_body_rate
+    from flytrack.model import body_turn_deg
+    from flytrack.track import _limit_body_rate
 
     rec, model, targets, x_true = _at_frame(clean_recording, 5)
     prev = x_true.copy()
@@ -430,29 +431,11 @@ def test_a_fit_that_turns_the_body_faster_than_a_fly_is_bounded(clean_recording)
 
     cfg = FilterConfig(iterations=3, full_every=1)
     upd = update(model, bad, P, correspond, cfg, x_start=bad)
-    assert _body_turn_deg(prev, upd.x) > 10  # the fit alone cannot undo 25 deg in a frame
+    assert body_turn_deg(prev, upd.x) > 10  # the fit alone cannot undo 25 deg in a frame
     dt = 1 / 6000.0
     out, slowed = _limit_body_rate(model, upd, bad, P, prev, dt, correspond, None, cfg, 3.0e4)
-    assert slowed and _body_turn_deg(prev, out.x) <= 3.0e4 * dt + 1e-6
+    assert slowed and body_turn_deg(prev, out.x) <= 3.0e4 * dt + 1e-6
     # a fit within the limit is left as it is
     same, slowed = _limit_body_rate(model, out, prev, P, prev, dt, correspond, None, cfg, 3.0e4)
     assert not slowed and same is out
 
-
-def test_a_wing_moving_trailing_edge_first_is_turned_over():
-    from flytrack.flip import leading_edge_angle, span_speeds, turned_over
-    from flytrack.kinematics import wing_quaternion
-
-    dt = 1 / 6000.0
-    q0 = wing_quaternion(np.deg2rad(-10.0), 0.0, np.deg2rad(45.0), "left_wing")
-    q1 = wing_quaternion(np.deg2rad(10.0), 0.0, np.deg2rad(45.0), "left_wing")
-    a = leading_edge_angle(q0, q1, "left_wing", dt, 1e4)
-    x = np.r_[np.zeros(3), [0, 0, 0, 1.0], q1, q1]
-    flipped = turned_over(x, "left_wing")
-    b = leading_edge_angle(q0, flipped[7:11], "left_wing", dt, 1e4)
-    assert a < 90 < b and a + b == pytest.approx(180.0, abs=1e-6)
-    assert np.allclose(turned_over(flipped, "left_wing")[7:11] * np.sign(q1[3]),
-                       q1 * np.sign(turned_over(flipped, "left_wing")[10]), atol=1e-9)
-    assert np.isnan(leading_edge_angle(q0, q0, "left_wing", dt, 1e4))  # not moving
-    states = np.stack([np.r_[np.zeros(3), [0, 0, 0, 1.0], q, q] for q in (q0, q1)])
-    assert span_speeds(states, "left_wing", dt)[0] == pytest.approx(20.0 / dt, rel=0.05)

@@ -125,7 +125,7 @@ def run_kinematics(out: str | Path, *, fps: float | None = None, up=None,
                              "wing_cutoff_hz": wing_cutoff_hz,
                              "body_cutoff_hz": body_cutoff_hz} if smooth else None)
     summary["warnings"] = messages
-    summary["unusable_views"] = _view_notes(out)
+    summary["unusable_views"] = track_meta(out).get("view_notes", [])
     write_table(out / "kinematics.csv", KINEMATICS_COLUMNS, kin)
     table = {c: np.array([r[c] for r in strokes], dtype=object if c == "wing" else None)
              for c in STROKE_COLUMNS}
@@ -137,15 +137,38 @@ def run_kinematics(out: str | Path, *, fps: float | None = None, up=None,
     return summary
 
 
-def _view_notes(out: Path) -> list:
-    """The views the tracker could not use, per frame (track.h5's ``view_notes``)."""
-    h5 = out / "track.h5"
+def track_meta(out: str | Path) -> dict:
+    """The attributes of a track's ``track.h5`` (JSON ones decoded): options, inputs_sha256,
+    cameras, view_notes, message, flytrack_version; empty without a track.h5."""
+    h5 = Path(out) / "track.h5"
     if not h5.exists():
-        return []
+        return {}
     import h5py
 
+    meta: dict = {}
     with h5py.File(h5, "r") as f:
-        return json.loads(f.attrs.get("view_notes", "[]"))
+        for k in ("options", "inputs_sha256", "cameras", "view_notes"):
+            if k in f.attrs:
+                meta[k] = json.loads(f.attrs[k])
+        for k in ("message", "flytrack_version"):
+            meta[k] = str(f.attrs.get(k, ""))
+    return meta
+
+
+def read_track_files(out: str | Path) -> dict:
+    """A track folder's poses (:func:`read_track`), every frame's status and residual (by
+    frame number) and :func:`track_meta`; an error naming the folder when it holds no track."""
+    out = Path(out)
+    pose = out / "pose.csv"
+    if not pose.exists():
+        raise RecordingError(f"{out}: no track here (expected pose.csv from flytrack track)")
+    cols = read_csv_columns(pose, ("frame", "residual_px"), what="pose file",
+                            optional_text=("status",))
+    frames = cols["frame"].astype(int).tolist()
+    return {"poses": read_track(out),
+            "status": dict(zip(frames, cols.get("status", ["ok"] * len(frames)), strict=True)),
+            "residual": dict(zip(frames, cols["residual_px"].tolist(), strict=True)),
+            "meta": track_meta(out)}
 
 
 def view_notes_lines(notes: list) -> list[str]:

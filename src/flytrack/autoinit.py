@@ -56,7 +56,7 @@ from .filter import FilterConfig, mean_residual_px, update
 from .init import registration_model
 from .kernels import polygon_spans
 from .kinematics import wing_angles, wing_quaternion
-from .model import WING_SLICES, FlyModel, FlyShape, make_state, rotation_matrices
+from .model import WING_SLICES, FlyModel, FlyShape, body_turn_deg, make_state, rotation_matrices
 from .recover import check_wings, mean_iou, part_masks, silhouette_iou
 from .register import register
 from .render import fill_projected
@@ -597,7 +597,7 @@ class _Search:
         iou, prec = self.judge(model, fit.x)
         log.debug("refined: overlap %.3f, residual %.2f px", iou, fit.residual_px,
                   extra={"state": fit.x, "stage": "refined"})
-        if winner is not None and _body_angle(fit.x, winner) <= cfg.distinct_body_deg:
+        if winner is not None and body_turn_deg(fit.x, winner) <= cfg.distinct_body_deg:
             return None
         iou, prec, fit = self.restart(model, coarse, fit, iou, prec)
         return iou, prec, fit, shape
@@ -632,12 +632,6 @@ def _length_px(shape: FlyShape, x: np.ndarray, cameras) -> float:
     px = [shape.length / float(cam.mm_per_px(x[:3])) for cam in cameras
           if float(cam.depth(x[:3])) > 0]
     return float(np.mean(px)) if px else 0.0
-
-
-def _body_angle(a: np.ndarray, b: np.ndarray) -> float:
-    """Angle (deg) between the body rotations of two states."""
-    return float(np.rad2deg((Rotation.from_quat(a[3:7]).inv()
-                             * Rotation.from_quat(b[3:7])).magnitude()))
 
 
 def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
@@ -693,7 +687,7 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
                    key=lambda c: -c[0])
     iou, prec, fit, shape = search.finish(*cands[0][1:])
     # a close runner-up with another body is finished too before the winner is trusted
-    other = [c for c in cands[1:] if _body_angle(c[1].x, fit.x) > cfg.distinct_body_deg]
+    other = [c for c in cands[1:] if body_turn_deg(c[1].x, fit.x) > cfg.distinct_body_deg]
     if other and other[0][0] >= iou - cfg.ambiguity_margin:
         second = search.finish(*other[0][1:], winner=fit.x)
         if second is None:
@@ -702,7 +696,7 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
         else:
             log.debug("runner-up finished: overlap %.3f against %.3f", second[0], iou,
                       extra={"state": second[2].x, "stage": "runner-up"})
-            apart = _body_angle(second[2].x, fit.x)
+            apart = body_turn_deg(second[2].x, fit.x)
             if abs(second[0] - iou) < cfg.tie_margin and apart > cfg.distinct_body_deg:
                 raise RecordingError(
                     f"automatic initialization failed: two poses with bodies {apart:.0f} deg "

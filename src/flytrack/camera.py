@@ -148,10 +148,7 @@ class Camera:
         stays right where a DLT's K is ill-conditioned (a principal point far outside the
         image, a mirrored view)."""
         Xc = self.to_camera(points_world)
-        x = Xc @ self.K.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ideal = x[..., :2] / x[..., 2:3]
-        return self.mm_per_px_at(ideal, Xc[..., 2])
+        return self.mm_per_px_at(self._ideal(Xc), Xc[..., 2])
 
     def mm_per_px_at(self, ideal_px: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """:meth:`mm_per_px` of points given by their ideal (undistorted) pixels (..., 2)
@@ -239,10 +236,14 @@ class Camera:
 
     def project_camera(self, Xc: np.ndarray) -> np.ndarray:
         """Project camera-frame points (..., 3) (from :meth:`to_camera`) to pixels."""
+        ideal = self._ideal(Xc)
+        return self.distort(ideal) if self.dist else ideal
+
+    def _ideal(self, Xc: np.ndarray) -> np.ndarray:
+        """Ideal (pinhole, undistorted) pixels of camera-frame points (..., 3)."""
         x = Xc @ self.K.T
         with np.errstate(divide="ignore", invalid="ignore"):
-            ideal = x[..., :2] / x[..., 2:3]
-        return self.distort(ideal) if self.dist else ideal
+            return x[..., :2] / x[..., 2:3]
 
     def depth(self, points_world: np.ndarray) -> np.ndarray:
         """Depth along the optical axis of world points (..., 3) -> (...)."""

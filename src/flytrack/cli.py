@@ -179,11 +179,16 @@ def synth(out, scenario, motion, calibration, pixel_origin, up_spec, body_length
                           frame_range=frame_range, seed=seed, fps=fps, image_size=size,
                           noise=noise, motion_blur=blur, defocus=defocus, masks=masks, fly=fly,
                           legs=legs, pipette=pipette, init_points=not no_init_points)
-    from .synth._recording import _plan_motion
+    done = [0]
 
-    n = _plan_motion(cfg).n if motion is not None else cfg.frames
-    with tqdm(total=n, unit="frame", desc="synth", disable=None, leave=False) as bar:
-        path = synthesize(out, cfg, overwrite=overwrite, progress=bar.update)
+    def progress(k):
+        done[0] += k
+        bar.update(k)
+
+    with tqdm(total=cfg.frames if motion is None else None, unit="frame", desc="synth",
+              disable=None, leave=False) as bar:
+        path = synthesize(out, cfg, overwrite=overwrite, progress=progress)
+    n = done[0]
     what = f"{motion.name} through {calibration.name}" if motion is not None else scenario
     click.echo(f"wrote {n} frames ({what}, {fly} fly, seed {seed}) to {path}")
 

@@ -36,6 +36,7 @@ __all__ = [
     "make_state",
     "normalize_state",
     "align_state",
+    "body_turn_deg",
 ]
 
 STATE_SIZE = 15
@@ -98,6 +99,12 @@ def align_state(p, ref) -> np.ndarray:
         dot = np.sum(p[..., s] * ref[..., s], axis=-1, keepdims=True)
         p[..., s] = np.where(dot < 0, -p[..., s], p[..., s])
     return p
+
+
+def body_turn_deg(a, b) -> float:
+    """Angle (deg) between the body rotations of two states (15,)."""
+    return float(np.rad2deg((Rotation.from_quat(np.asarray(a, float)[3:7]).inv()
+                             * Rotation.from_quat(np.asarray(b, float)[3:7])).magnitude()))
 
 
 def rotations(q) -> Rotation:

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .errors import InputError, OutputExistsError, RecordingError
+from .errors import InputError, OutputExistsError
 from .kinematics import KINEMATICS_COLUMNS
 from .model import LANDMARKS, FlyModel
 
@@ -48,35 +48,16 @@ _SKELETON_EDGES = [[0, 1], [2, 3], [4, 5]]  # body axis, left wing span, right w
 
 
 def _track_files(track_dir: Path) -> dict:
-    import h5py
-
-    from .analysis import read_track
+    """:func:`~flytrack.analysis.read_track_files` and the track's kinematics.csv."""
+    from .analysis import read_track_files
     from .io import read_csv_columns
 
-    pose = track_dir / "pose.csv"
-    if not pose.exists():
-        raise RecordingError(f"{track_dir}: no track here (expected pose.csv from flytrack "
-                             "track)")
-    poses = read_track(track_dir)
-    cols = read_csv_columns(pose, ("frame", "residual_px"), what="pose file",
-                            optional_text=("status",))
-    frames = cols["frame"].astype(int)
-    status = dict(zip(frames.tolist(), cols.get("status", ["ok"] * len(frames)), strict=True))
-    resid = dict(zip(frames.tolist(), cols["residual_px"].tolist(), strict=True))
-    meta: dict = {}
-    h5 = track_dir / "track.h5"
-    if h5.exists():
-        with h5py.File(h5, "r") as f:
-            for k in ("options", "inputs_sha256", "cameras"):
-                if k in f.attrs:
-                    meta[k] = json.loads(f.attrs[k])
-            meta["message"] = str(f.attrs.get("message", ""))
-            meta["flytrack_version"] = str(f.attrs.get("flytrack_version", ""))
-    kin = None
+    out = read_track_files(track_dir)
+    out["kin"] = None
     if (track_dir / "kinematics.csv").exists():
-        kin = read_csv_columns(track_dir / "kinematics.csv", KINEMATICS_COLUMNS,
-                               what="kinematics")
-    return {"poses": poses, "status": status, "residual": resid, "meta": meta, "kin": kin}
+        out["kin"] = read_csv_columns(track_dir / "kinematics.csv", KINEMATICS_COLUMNS,
+                                      what="kinematics")
+    return out
 
 
 def _video(nwb, cam, src, fps: float, nwb_path: Path):

@@ -90,26 +90,21 @@ def write_overlay(track_dir: str | Path, out: str | Path, *, recording=None, fra
     """Write the overlay of the track in ``track_dir`` as an MP4 (or, with ``png``, a folder
     of PNG frames) at ``out``; ``frames`` a range of recording frames (default: all the
     track's); ``rate`` the playback rate (frames/s)."""
-    from .analysis import read_track
-    from .io import atomic_path, load_recording, read_csv_columns
-    from .nwb import _track_files
+    from .analysis import read_track_files
+    from .io import atomic_path, load_recording
 
     track_dir, out = Path(track_dir), Path(out)
     if out.exists() and not overwrite:
         raise OutputExistsError(f"{out}: already exists (pass --overwrite to replace it)")
     if not png and out.suffix.lower() != ".mp4":
         raise InputError(f"-o: expected a file name ending in .mp4 (or --png), got {out.name!r}")
-    meta = _track_files(track_dir)["meta"]
+    track = read_track_files(track_dir)
+    meta, poses, status = track["meta"], track["poses"], track["status"]
     recording = recording or (meta.get("options") or {}).get("recording")
     if recording is None:
         raise InputError(f"{track_dir}: the track does not say which recording it was made "
                          "from; pass --recording REC")
     rec = load_recording(recording)
-    poses = read_track(track_dir)
-    status_col = read_csv_columns(track_dir / "pose.csv", ("frame",), what="pose file",
-                                  optional_text=("status",))
-    status = dict(zip(status_col["frame"].astype(int).tolist(),
-                      status_col.get("status", ["ok"] * len(status_col["frame"])), strict=True))
     tracked = [int(f) for f in poses.frames if int(f) in status]
     if frames is not None:
         bad = [f for f in frames if f not in status]

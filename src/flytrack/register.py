@@ -35,8 +35,8 @@ from .model import FlyModel, rotation_matrices
 from .render import fill_projected
 from .segment import Segmentation
 
-__all__ = ["GROUPS", "Correspondences", "RegisterConfig", "frame_targets",
-           "landmark_correspondences", "register", "research", "residuals"]
+__all__ = ["GROUPS", "Correspondences", "RegisterConfig", "frame_targets", "register", "research",
+           "residuals"]
 
 #: part groups registered together, and which model parts draw each
 GROUPS = {"body": ("body", "head"), "left_wing": ("left_wing",), "right_wing": ("right_wing",)}
@@ -117,49 +117,6 @@ def world_points(model: FlyModel, poses: np.ndarray, group: np.ndarray,
         if sel.any():
             X[:, sel] = local[sel] @ np.swapaxes(R[:, g], 1, 2) + model.hinges[side]
     return X @ np.swapaxes(Rb, 1, 2) + T[:, None, :]
-
-
-def landmark_correspondences(model: FlyModel, x: np.ndarray, cameras: list[Camera],
-                             points: dict[str, np.ndarray], *, copies: int = 1
-                             ) -> Correspondences:
-    """Clicked landmarks as correspondences: each model landmark (head and tail tips, the
-    hinges, the wing tips) with the ray of its click in every view that has one (Eq. 13),
-    ``copies`` times, so that a few clicks weigh against hundreds of edge points and the
-    fit stays where the user clicked (the edges then settle the rest: the wings' rotation
-    about the span). ``points``: name -> (n_cameras, 2) pixels, NaN where not clicked."""
-    sh = model.shape
-    spec = {"head": (0, sh.head_tip), "tail": (0, sh.tail),
-            "left_hinge": (1, np.zeros(3)), "right_hinge": (2, np.zeros(3)),
-            "left_tip": (1, sh.wing_tip("left_wing")), "right_tip": (2, sh.wing_tip("right_wing"))}
-    groups, local, cam, px = [], [], [], []
-    for name, (g, loc) in spec.items():
-        if name not in points:
-            continue
-        for c, uv in enumerate(np.asarray(points[name], float)):
-            if np.all(np.isfinite(uv)):
-                groups.append(g)
-                local.append(loc)
-                cam.append(c)
-                px.append(uv)
-    if not groups:
-        return Correspondences.empty()
-    group, local, cam, px = np.array(groups), np.array(local), np.array(cam), np.array(px)
-    X = world_points(model, np.asarray(x, float)[None], group, local)[0]
-    n = np.empty((len(px), 3))
-    m = np.empty((len(px), 3))
-    mm = np.empty(len(px))
-    model_px = np.empty((len(px), 2))
-    for c in np.unique(cam):
-        sel = cam == c
-        n[sel], m[sel] = cameras[c].rays(px[sel])
-        mm[sel] = cameras[c].mm_per_px(X[sel])
-        model_px[sel] = cameras[c].project(X[sel])
-    d = px - model_px
-    off = np.linalg.norm(d, axis=1)
-    nrm = d / np.maximum(off, 1e-12)[:, None]
-    one = Correspondences(group=group, local=local, n=n, m=m, camera=cam, mm_per_px=mm,
-                          offset_px=off, model_px=model_px, edge_px=px, normal_px=nrm)
-    return Correspondences.concatenate([one] * max(int(copies), 1))
 
 
 def residuals(model: FlyModel, poses: np.ndarray, corr: Correspondences) -> np.ndarray:

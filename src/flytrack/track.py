@@ -21,10 +21,9 @@ import numpy as np
 from .autoinit import auto_initialize
 from .errors import RecordingError
 from .filter import FilterConfig, process_noise, update
-from .flip import FlipConfig, leading_edge_angle, span_speeds, turned_over
 from .init import pose_from_landmarks, registration_model, triangulate_init_points
 from .io import Recording
-from .model import FlyModel, FlyShape
+from .model import FlyModel, FlyShape, body_turn_deg
 from .pipeline import segmented_frames
 from .prior import MotionDatabase, constant_velocity
 from .recover import (
@@ -35,14 +34,7 @@ from .recover import (
     silhouette_iou,
     wing_hypotheses,
 )
-from .register import (
-    GROUP_INDEX,
-    Correspondences,
-    RegisterConfig,
-    landmark_correspondences,
-    register,
-    research,
-)
+from .register import GROUP_INDEX, RegisterConfig, register, research
 from .segment import SegmentConfig, make_segmenters
 from .shape_fit import fit_body_shape
 
@@ -78,13 +70,10 @@ class TrackConfig:
     # the animal's, and on fast escapes the fitted body tracked worse; off by default
     fit_shape: bool = False
     auto_init: bool = False  # initialize from the masks even when there are init points
-    # the clicked points as measurements of the first frame's fit (else only its start)
-    clicks_as_measurements: bool = False
     # between full registrations, search the body's edges again from the same model points
     # instead of re-rendering its occluding contour (15-25 % faster; mixed on hard cases)
     refine_by_search: bool = False
     recover: RecoverConfig = field(default_factory=RecoverConfig)
-    flip: FlipConfig = field(default_factory=FlipConfig)
     # no fly turns its body faster than this (real take-offs and escapes: up to about
     # 2e4 deg/s); a fit that does was dragged by a wing: fitted again with the wings kept
     # from moving the body, and the body's turn bounded to this
@@ -137,15 +126,6 @@ def _wing_costs(model: FlyModel, x: np.ndarray, cameras, targets, rcfg) -> dict[
     return out
 
 
-def _with_clicks(corr: Correspondences, model, x, rec: Recording, cfg: TrackConfig
-                 ) -> Correspondences:
-    """The first frame's edge correspondences and, when it starts from clicks, the clicks."""
-    if not cfg.clicks_as_measurements or rec.init_points is None or cfg.auto_init:
-        return corr
-    return Correspondences.concatenate(
-        [corr, landmark_correspondences(model, x, rec.cameras, rec.init_points)])
-
-
 def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackConfig
                   ) -> tuple[np.ndarray, FlyShape]:
     """The first frame's state from the recording's init points, wing rotation resolved;
@@ -170,8 +150,7 @@ def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackCon
     quick = replace(cfg.filter, iterations=4, full_every=1, roll_constraint=False)
 
     def correspond(x):
-        return _with_clicks(register(model, x, rec.cameras, targets, cfg.register), model, x,
-                            rec, cfg)
+        return register(model, x, rec.cameras, targets, cfg.register)
 
     best = {"left_wing": (np.inf, None), "right_wing": (np.inf, None)}
     for psi in np.linspace(0.0, 2 * np.pi, cfg.wing_hypotheses, endpoint=False):
@@ -190,9 +169,8 @@ def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackCon
         # the roll that the clicked hinges only roughly give
         fitted = registration_model(shape)
         final = replace(cfg.filter, iterations=cfg.init_refit_iterations, full_every=1)
-        x = update(fitted, x, P0, lambda z: _with_clicks(
-            register(fitted, z, rec.cameras, targets, cfg.register), fitted, z, rec, cfg),
-            final).x
+        x = update(fitted, x, P0, lambda z: register(fitted, z, rec.cameras, targets,
+                                                     cfg.register), final).x
     return x, shape
 
 
@@ -218,6 +196,8 @@ def unusable_views(model: FlyModel, x: np.ndarray, cameras, targets) -> list[tup
     index, why). The fly is in a view when its head, tail and wing tips at state x project
     inside the image; the view is unusable when it has no foreground at all (a blank, dark
     or corrupt frame, or a failed segmentation)."""
+    if all(t is not None for t in targets):
+        return []
     lm = model.landmarks(x)
     pts = np.stack([lm[n] for n in ("head", "tail", "left_tip", "right_tip")])
     out = []
@@ -229,13 +209,6 @@ def unusable_views(model: FlyModel, x: np.ndarray, cameras, targets) -> list[tup
     return out
 
 
-def _body_turn_deg(a: np.ndarray, b: np.ndarray) -> float:
-    from scipy.spatial.transform import Rotation
-
-    return float(np.rad2deg((Rotation.from_quat(a[3:7]).inv()
-                             * Rotation.from_quat(b[3:7])).magnitude()))
-
-
 def _limit_body_rate(model, upd, x_pred, P_pred, prev: np.ndarray, dt: float, correspond,
                      refine, fcfg, max_rate_deg_s: float):
     """The update, or, when its body turned faster than a fly can from the previous frame,
@@ -244,11 +217,11 @@ def _limit_body_rate(model, upd, x_pred, P_pred, prev: np.ndarray, dt: float, co
     from scipy.spatial.transform import Rotation, Slerp
 
     limit = max_rate_deg_s * dt
-    if _body_turn_deg(prev, upd.x) <= limit:
+    if body_turn_deg(prev, upd.x) <= limit:
         return upd, False
 
     def bounded(x):
-        turn = _body_turn_deg(prev, x)
+        turn = body_turn_deg(prev, x)
         if turn <= limit:
             return x
         out = x.copy()
@@ -256,43 +229,10 @@ def _limit_body_rate(model, upd, x_pred, P_pred, prev: np.ndarray, dt: float, co
         out[3:7] = Slerp([0.0, 1.0], pair)(limit / turn).as_quat()
         return out
 
-    start = bounded(x_pred)
-    alone = replace(fcfg, wings_inform_body=False)
-    cand = update(model, start, P_pred, correspond, alone, refine)
-    x = bounded(cand.x)
-    if not np.array_equal(x, cand.x):
-        cand = update(model, x, P_pred, correspond, replace(alone, iterations=1), refine,
-                      x_start=x)
-        cand.x = bounded(cand.x)
+    cand = update(model, bounded(x_pred), P_pred, correspond,
+                  replace(fcfg, wings_inform_body=False), refine)
+    cand.x = bounded(cand.x)
     return cand, True
-
-
-def _turn_back_wings(model, upd, x_pred, P_pred, states: list, dt: float, correspond, refine,
-                     fcfg, fc: FlipConfig):
-    """The update with each wing that moves trailing edge first turned back over its span
-    and fitted again (flip.py), unless that fits clearly worse; the frames of the track
-    before it that were turned over too are turned back in ``states``. Returns the update
-    and whether a wing was turned."""
-    turned = False
-    recent = np.array(states[-fc.peak_frames:] + [upd.x])
-    for side, sl in (("left_wing", slice(7, 11)), ("right_wing", slice(11, 15))):
-        speeds = span_speeds(recent, side, dt)
-        floor = max(fc.min_speed_deg_s, fc.peak_fraction * float(np.nanmax(speeds)))
-        a = leading_edge_angle(states[-1][sl], upd.x[sl], side, dt, floor)
-        if not a > fc.max_angle_deg:
-            continue
-        cand = update(model, turned_over(x_pred, side), P_pred, correspond, fcfg, refine,
-                      x_start=turned_over(upd.x, side))
-        if not _fit_cost(cand) <= fc.max_cost_ratio * _fit_cost(upd) + fc.slack_px:
-            continue
-        upd, turned = cand, True
-        # the track's frames since the reversal moved trailing edge first too: turn them
-        for j in range(len(states) - 1, max(len(states) - 1 - fc.max_history, 0), -1):
-            aj = leading_edge_angle(states[j - 1][sl], states[j][sl], side, dt, floor)
-            if not aj > 90.0:
-                break
-            states[j] = turned_over(states[j], side)
-    return upd, turned
 
 
 def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine, cfg):
@@ -384,18 +324,15 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             t2 = time.perf_counter()
             timing["predict"] += t2 - t1
 
-            first = not states
-
-            def correspond(x, targets=targets, model=model, first=first):
-                corr = register(model, x, cams, targets, cfg.register)
-                return _with_clicks(corr, model, x, rec, cfg) if first and initial is None \
-                    else corr
+            def correspond(x, targets=targets, model=model):
+                return register(model, x, cams, targets, cfg.register)
 
             def refine(x, corr, targets=targets, model=model):
                 if cfg.refine_by_search:  # every point searched again, nothing re-rendered
                     return research(model, x, cams, targets, corr, cfg.register)
                 return register(model, x, cams, targets, cfg.register, reuse_wings=corr)
 
+            first = not states
             fcfg = cfg.filter if not first else replace(
                 cfg.filter, iterations=cfg.init_iterations, full_every=1)
             cv = constant_velocity(states[-2], states[-1]) if prior_used else None
@@ -430,16 +367,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                                                    cfg.max_body_rate_deg_s)
                     if slowed:
                         masks = None
-                if not first and cfg.flip.enabled:
-                    upd, flipped = _turn_back_wings(model, upd, x_pred, P_pred, states, dt,
-                                                    correspond, refine, fcfg, cfg.flip)
-                    if flipped:
-                        masks = None
                 x, P = upd.x, upd.P
-                if first and initial is None and rec.init_points is not None:
-                    # the clicks pinned the first fit; the next frames' fits are not to
-                    # inherit the certainty they gave (else the edges barely move them)
-                    P = P_pred
                 run_predicted = 0
                 if masks is None:
                     masks = part_masks(model, x, cams, targets)

@@ -47,8 +47,8 @@ class MotionTable:
         a = self.table[i0.reshape(-1)]
         b = self.table[i1.reshape(-1)]
         out = a + f[:, None] * (b - a)
-        for _, s in _QUATS:
         # Slerp: q(f) = q0 exp(f log(q0^-1 q1)), exact at the rows (f = 0)
+        for _, s in _QUATS:
             r0 = Rotation.from_quat(a[:, s])
             rel = (r0.inv() * Rotation.from_quat(b[:, s])).as_rotvec()
             q = (r0 * Rotation.from_rotvec(rel * f[:, None])).as_quat()
