@@ -54,3 +54,19 @@ def run_cli(args, capsys):
         code = exc.code
     out = capsys.readouterr()
     return code or 0, out.out, out.err
+
+
+def recording_in_format(rec_dir, name: str, write, suffix: str):
+    """A second recording.toml (``name``) beside a synthetic recording whose cameras read
+    their frames from one file each, written by ``write(frames (N, H, W), path)`` as
+    ``<camera><suffix>``; returns its path."""
+    import cv2
+
+    text = (rec_dir / "recording.toml").read_text()
+    for cam in ("cam1", "cam2", "cam3"):
+        imgs = np.stack([cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+                         for p in sorted((rec_dir / cam).glob("*.png"))])
+        write(imgs, rec_dir / f"{cam}{suffix}")
+        text = text.replace(f'frames = "{cam}/*.png"', f'frames = "{cam}{suffix}"')
+    (rec_dir / name).write_text(text)
+    return rec_dir / name

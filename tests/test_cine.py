@@ -13,7 +13,7 @@ from flytrack.cine import CineFile
 from flytrack.errors import RecordingError
 from flytrack.io import load_recording
 
-from helpers import DATA
+from helpers import DATA, recording_in_format
 from helpers import run_cli as run
 
 PHANTOM = DATA / "phantom"
@@ -170,21 +170,14 @@ def test_a_truncated_cine_in_a_recording_is_one_line(tmp_path, capsys):
 
 
 def test_a_cine_recording_tracks_like_its_png_version(tmp_path):
-    import cv2
-
     from flytrack.synth import SynthConfig, synthesize
     from flytrack.track import track_recording
 
     rec_dir = synthesize(tmp_path / "rec", SynthConfig(frames=5, size=192, fly_px=60.0, seed=86,
                                                        masks=False, fly="model"))
-    text = (rec_dir / "recording.toml").read_text()
-    for name in ("cam1", "cam2", "cam3"):
-        imgs = np.stack([cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-                         for p in sorted((rec_dir / name).glob("*.png"))])
-        write_cine(rec_dir / f"{name}.cine", imgs, bits=8, real_bpp=8)
-        text = text.replace(f'frames = "{name}/*.png"', f'frames = "{name}.cine"')
-    (rec_dir / "cine.toml").write_text(text)
-    png, cine = load_recording(rec_dir), load_recording(rec_dir / "cine.toml")
+    toml = recording_in_format(rec_dir, "cine.toml",
+                               lambda imgs, p: write_cine(p, imgs, bits=8, real_bpp=8), ".cine")
+    png, cine = load_recording(rec_dir), load_recording(toml)
     assert isinstance(cine.frames[0], CineFile)
     a = track_recording(png, frames=range(0, 3), prior=None)
     b = track_recording(cine, frames=range(0, 3), prior=None)

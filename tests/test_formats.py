@@ -18,7 +18,7 @@ from flytrack.errors import CalibrationError, RecordingError
 from flytrack.io import load_recording, open_frames
 from flytrack.sources import MrawFile, VideoFile
 
-from helpers import DATA, make_rig3, run_cli
+from helpers import DATA, make_rig3, recording_in_format, run_cli
 
 PHOTRON = DATA / "photron"
 MCSC = DATA / "flydra_sample_calibration"
@@ -83,7 +83,6 @@ def test_video_random_access_is_exact_and_lossy_codecs_are_warned(tmp_path):
 
 
 def test_an_mraw_recording_tracks_like_its_png_version(tmp_path):
-    import cv2
     import pyMRAW
 
     from flytrack.synth import SynthConfig, synthesize
@@ -91,14 +90,9 @@ def test_an_mraw_recording_tracks_like_its_png_version(tmp_path):
 
     rec_dir = synthesize(tmp_path / "rec", SynthConfig(frames=6, size=256, fly_px=70.0, seed=82,
                                                        masks=False))
-    text = (rec_dir / "recording.toml").read_text()
-    for name in ("cam1", "cam2", "cam3"):
-        imgs = np.stack([cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-                         for p in sorted((rec_dir / name).glob("*.png"))])
-        pyMRAW.save_mraw(imgs, str(rec_dir / f"{name}.cih"), bit_depth=8)
-        text = text.replace(f'frames = "{name}/*.png"', f'frames = "{name}.cih"')
-    (rec_dir / "mraw.toml").write_text(text)
-    png, mraw = load_recording(rec_dir), load_recording(rec_dir / "mraw.toml")
+    toml = recording_in_format(
+        rec_dir, "mraw.toml", lambda imgs, p: pyMRAW.save_mraw(imgs, str(p), bit_depth=8), ".cih")
+    png, mraw = load_recording(rec_dir), load_recording(toml)
     assert isinstance(mraw.frames[0], MrawFile)
     a = track_recording(png, frames=range(0, 4), prior=None)
     b = track_recording(mraw, frames=range(0, 4), prior=None)
