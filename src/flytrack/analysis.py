@@ -147,7 +147,7 @@ def track_meta(out: str | Path) -> dict:
 
     meta: dict = {}
     with h5py.File(h5, "r") as f:
-        for k in ("options", "inputs_sha256", "cameras", "view_notes"):
+        for k in ("options", "inputs_sha256", "cameras", "view_notes", "keyframes"):
             if k in f.attrs:
                 meta[k] = json.loads(f.attrs[k])
         for k in ("message", "flytrack_version"):

@@ -237,8 +237,11 @@ def _load_prior(prior_files, no_prior):
 
 
 def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, *,
-               auto_init=False, fit_shape=False):
-    """Track a recording into ``output``; return (result, paths, seconds)."""
+               auto_init=False, fit_shape=False, keyframes=None, progress=None):
+    """Track a recording into ``output``; return (result, paths, seconds).
+
+    ``keyframes``: a keyframes.csv to anchor the track on (keyframes.py); ``progress``
+    (done, total) is called as frames are tracked, besides the progress bar."""
     import time
 
     from tqdm import tqdm
@@ -252,21 +255,55 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
     frames = parse_frame_range(frame_spec, rec.n_frames, first=rec.first_frame)
     check_outputs(Path(output), OUTPUTS, overwrite=overwrite)
     prior = _load_prior(prior_files, no_prior)
+    config = TrackConfig(auto_init=auto_init, fit_shape=fit_shape)
+    kfs = None
+    if keyframes is not None:
+        from .errors import RecordingError
+        from .keyframes import keyframes_shape, read_keyframes
+
+        kfs = read_keyframes(keyframes, n_frames=rec.n_frames, first_frame=rec.first_frame)
+        if not kfs:
+            raise RecordingError(f"{keyframes}: no keyframes in the file")
+    # frames done: forward, then backward from each keyframe to the one before it
+    total = len(frames) if kfs is None else _keyframe_work(frames, kfs)
     t0 = time.perf_counter()
-    with tqdm(total=len(frames), unit="frame", desc="track", disable=None, leave=False) as bar:
-        result = track_recording(rec, frames=frames, prior=prior, progress=bar.update,
-                                 config=TrackConfig(auto_init=auto_init, fit_shape=fit_shape))
+    with tqdm(total=total, unit="frame", desc="track", disable=None, leave=False) as bar:
+        done = [0]
+
+        def step(n):
+            bar.update(n)
+            done[0] += n
+            if progress is not None:
+                progress(done[0], total)
+
+        if kfs is None:
+            result = track_recording(rec, frames=frames, prior=prior, progress=step,
+                                     config=config)
+        else:
+            from .keyframes import track_with_keyframes
+
+            result = track_with_keyframes(rec, frames, kfs, prior=prior, config=config,
+                                          shape=keyframes_shape(keyframes), progress=step)
     seconds = time.perf_counter() - t0
     options = {"frames": f"{frames.start}:{frames.stop}", "prior": [str(p) for p in prior_files]
                or ("none" if no_prior else "default"),
                "init": "auto" if auto_init or rec.init_points is None else "init points",
                "recording": str(rec.path.resolve())}
+    if keyframes is not None:
+        options["keyframes"] = str(Path(keyframes).resolve())
     paths = write_track(result, output, up=rec.up, options=options, overwrite=overwrite,
                         inputs=recording_checksums(rec.path))
     from .analysis import view_notes_lines
 
     _echo_warnings(view_notes_lines(result.view_notes))
     return result, paths, seconds
+
+
+def _keyframe_work(frames: range, kfs) -> int:
+    """Frames a keyframed track processes: the forward pass and the backward ones."""
+    keys = sorted(k for k in kfs if k in frames)
+    lows = [frames.start] + [k + 1 for k in keys[:-1]]
+    return len(frames) + sum(k - lo + 1 for k, lo in zip(keys, lows, strict=True) if k > lo)
 
 
 def _status_line(result) -> str:
@@ -290,12 +327,16 @@ def _status_line(result) -> str:
                    "(the default without them).")
 @click.option("--fit-shape", is_flag=True,
               help="Fit the body's width profile and head to the first frame's masks.")
+@click.option("--keyframes", type=click.Path(path_type=Path), default=None,
+              help="keyframes.csv of poses set by hand (flytrack review): each is kept and "
+                   "the track runs forward and backward from it.")
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
 def track(recording, output, frame_spec, prior_files, no_prior, auto_init, fit_shape,
-          overwrite):
+          keyframes, overwrite):
     """Track the fly's body and wings in RECORDING."""
     result, paths, seconds = _run_track(recording, output, frame_spec, prior_files, no_prior,
-                                        overwrite, auto_init=auto_init, fit_shape=fit_shape)
+                                        overwrite, auto_init=auto_init, fit_shape=fit_shape,
+                                        keyframes=keyframes)
     click.echo(f"tracked {result.n} frames in {seconds:.1f} s ({result.n / seconds:.1f} "
                f"frames/s): {_status_line(result)}")
     if result.message:
@@ -675,6 +716,21 @@ def overlay(out, output, frame_spec, tile, rate, png, recording, overwrite):
         path = write_overlay(out, output, recording=recording, frames=frames, tile=tile,
                              png=png, rate=rate, overwrite=overwrite, progress=bar.update)
     click.echo(f"wrote {path}")
+
+
+@cli.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--port", type=click.IntRange(0, 65535), default=8765, show_default=True,
+              help="Port on 127.0.0.1 (0: any free one).")
+@click.option("--no-browser", is_flag=True, help="Do not open a browser.")
+@click.option("--recording", type=click.Path(path_type=Path), default=None,
+              help="The recording the track was made from [default: the one it names].")
+def review(out, port, no_browser, recording):
+    """Look at a track on the recording's frames in the browser, and correct it."""
+    from .review import serve
+
+    serve(out, port=port, recording=recording, open_browser=not no_browser,
+          echo=click.echo)
 
 
 def main(argv=None):

@@ -17,7 +17,7 @@ from .errors import InputError, OutputExistsError
 from .model import FlyModel
 from .render import render_rings
 
-__all__ = ["COLOURS", "draw_views", "write_overlay"]
+__all__ = ["COLOURS", "draw_camera", "draw_view", "draw_views", "write_overlay"]
 
 COLOURS = {"body": (0, 215, 255), "left_wing": (255, 140, 0), "right_wing": (40, 40, 230)}
 _SHIFT = 4
@@ -58,20 +58,26 @@ def draw_view(img: np.ndarray, model: FlyModel, x: np.ndarray, cam, *, scale: fl
     return out
 
 
+def draw_camera(rec, c: int, k: int, model: FlyModel, x: np.ndarray, *, tile: int
+                ) -> np.ndarray:
+    """Camera c's frame k, ``tile`` px wide, with the model at state x drawn and the
+    camera's name written on it (BGR uint8)."""
+    cam = rec.cameras[c]
+    g = np.clip(rec.frames[c].read_float(k) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    s = tile / cam.width
+    g = cv2.resize(g, (tile, int(round(cam.height * s))), interpolation=cv2.INTER_AREA
+                   if s < 1 else cv2.INTER_LINEAR)
+    v = draw_view(cv2.cvtColor(g, cv2.COLOR_GRAY2BGR), model, x, cam, scale=s)
+    cv2.putText(v, cam.name, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,
+                cv2.LINE_AA)
+    return v
+
+
 def draw_views(rec, model: FlyModel, x: np.ndarray, k: int, status: str, *,
                tile: int) -> np.ndarray:
     """Every camera's frame k with the model drawn, side by side, each ``tile`` px wide,
     with a caption; BGR uint8 with even width and height."""
-    views = []
-    for c, cam in enumerate(rec.cameras):
-        g = np.clip(rec.frames[c].read_float(k) * 255.0 + 0.5, 0, 255).astype(np.uint8)
-        s = tile / cam.width
-        g = cv2.resize(g, (tile, int(round(cam.height * s))), interpolation=cv2.INTER_AREA
-                       if s < 1 else cv2.INTER_LINEAR)
-        v = draw_view(cv2.cvtColor(g, cv2.COLOR_GRAY2BGR), model, x, cam, scale=s)
-        cv2.putText(v, cam.name, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,
-                    cv2.LINE_AA)
-        views.append(v)
+    views = [draw_camera(rec, c, k, model, x, tile=tile) for c in range(len(rec.cameras))]
     h = max(v.shape[0] for v in views)
     views = [cv2.copyMakeBorder(v, 0, h - v.shape[0], 0, 0, cv2.BORDER_CONSTANT) for v in views]
     sheet = np.hstack(views)

@@ -20,7 +20,7 @@ import numpy as np
 
 from .autoinit import auto_initialize
 from .errors import RecordingError
-from .filter import FilterConfig, process_noise, update
+from .filter import FilterConfig, mean_residual_px, process_noise, update
 from .init import pose_from_landmarks, registration_model, triangulate_init_points
 from .io import Recording
 from .model import FlyModel, FlyShape, body_turn_deg
@@ -100,6 +100,8 @@ class TrackResult:
     message: str = ""
     #: views unusable for a frame: {"camera", "frame", "why"}
     view_notes: list = field(default_factory=list)
+    #: frames whose pose a person set (keyframes.py), kept as set
+    keyframes: list = field(default_factory=list)
 
     @property
     def n(self) -> int:
@@ -271,8 +273,13 @@ def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine
 def track_recording(rec: Recording, *, frames: range | None = None,
                     prior: MotionDatabase | None = None, config: TrackConfig | None = None,
                     shape: FlyShape | None = None, initial: np.ndarray | None = None,
+                    anchors: dict[int, np.ndarray] | None = None,
                     progress=None) -> TrackResult:
     """Track a recording; ``initial`` (15,) overrides the init points when given.
+
+    ``anchors`` (frame -> state): frames whose pose is given (a user's keyframes): the pose
+    is kept as given, not fitted, and the filter goes on from it. ``frames`` may run
+    backwards (a range with a negative step).
 
     An exception while tracking (a corrupt frame) ends the tracking early: the frames done
     so far are returned with ``message`` saying why.
@@ -295,8 +302,17 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     model = None
     P = None
     run_predicted = 0
+    hist_start = 0  # states from here on are the motion the prediction extrapolates
     message = ""
     done = []
+
+    def keep(k, x, P, rpx, nc, iou, st, it, prior_used):
+        for out, v in ((states, x), (covs, P), (res, rpx), (ncorr, nc), (ious, iou),
+                       (status, st), (iters, it), (used, prior_used), (done, k)):
+            out.append(v)
+        if progress is not None:
+            progress(1)
+
     t_wait = time.perf_counter()
     try:
         for k, targets in segmented_frames(rec, frames, segs, cfg.register, timing=timing,
@@ -305,6 +321,24 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             t1 = time.perf_counter()
             timing["wait"] += t1 - t_wait
             prior_used = False
+            if anchors is not None and k in anchors:
+                if model is None:
+                    shape = shape or FlyShape()
+                    model = registration_model(shape)
+                x = np.asarray(anchors[k], float)
+                P = _initial_covariance(cfg)
+                run_predicted = 0
+                # the motion before a pose set by hand is not this pose's motion
+                hist_start = len(states)
+                if prior is not None:
+                    prior.reset()
+                corr = register(model, x, cams, targets, cfg.register)
+                nc = corr.per_camera(n_cam)
+                rpx = mean_residual_px(model, x, corr) if len(corr) else float("nan")
+                iou = silhouette_iou(part_masks(model, x, cams, targets), targets)
+                keep(k, x, P, rpx, nc, iou, "ok", 0, False)
+                t_wait = time.perf_counter()
+                continue
             if model is None:
                 if initial is not None:
                     x_pred, shape = np.asarray(initial, float), shape or FlyShape()
@@ -313,13 +347,14 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 model = registration_model(shape)
                 P_pred = _initial_covariance(cfg)
             else:
-                hist = np.array(states[-(prior.m if prior is not None else 2):])
+                since = states[hist_start:]
+                hist = np.array(since[-(prior.m if prior is not None else 2):])
                 if prior is not None and len(hist) >= prior.m:
                     x_pred, prior_used = prior.predict(hist)
-                elif len(states) >= 2:
-                    x_pred = constant_velocity(states[-2], states[-1])
+                elif len(since) >= 2:
+                    x_pred = constant_velocity(since[-2], since[-1])
                 else:
-                    x_pred = states[-1]
+                    x_pred = since[-1]
                 P_pred = P + Q
             t2 = time.perf_counter()
             timing["predict"] += t2 - t1
@@ -335,7 +370,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             first = not states
             fcfg = cfg.filter if not first else replace(
                 cfg.filter, iterations=cfg.init_iterations, full_every=1)
-            cv = constant_velocity(states[-2], states[-1]) if prior_used else None
+            cv = constant_velocity(since[-2], since[-1]) if prior_used else None
             if cv is not None and _wing_disagreement(cv, x_pred) > cfg.hypothesis_deg:
                 # the database and constant velocity disagree: a short fit from each, then
                 # the better one goes on (a slow drift does not show in one fit's residual)
@@ -378,17 +413,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             for c, why in unusable_views(model, x, cams, targets):
                 view_notes.append({"camera": rec.camera_names[c], "frame": int(k), "why": why})
             timing["quality"] += time.perf_counter() - t3
-            states.append(x)
-            covs.append(P)
-            res.append(rpx)
-            ncorr.append(nc)
-            ious.append(iou)
-            status.append(st)
-            iters.append(upd.iterations)
-            used.append(prior_used)
-            done.append(k)
-            if progress is not None:
-                progress(1)
+            keep(k, x, P, rpx, nc, iou, st, upd.iterations, prior_used)
             t_wait = time.perf_counter()
     except RecordingError as exc:
         if not done:

@@ -1,0 +1,278 @@
+"""Keyframes: poses a person set by hand, the anchors of a re-track.
+
+A user corrects a frame the way flight labs digitize: clicks a part's landmarks in two or
+more views (the body: head and tail; a wing: its tip and a point on its leading edge).
+The landmarks are triangulated and the part's pose is set from them; the other parts keep
+the track's pose. ``keyframes.csv`` has pose.csv's state columns and ``parts``, the parts
+that were set (``body``, ``left_wing``, ``right_wing``, joined by ``+``).
+
+``flytrack track REC --keyframes keyframes.csv`` tracks with every keyframe as an anchor:
+the forward pass is reset to each keyframe it reaches, a backward pass runs from each
+keyframe back to the one before it (or to the first frame), and each frame between keeps
+the pass that fits the images better. A keyframe's frame keeps the pose the user set.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .camera import triangulate
+from .errors import RecordingError
+from .io import POSE_COLUMNS, read_csv_rows, write_table
+from .model import FlyModel, normalize_state, split_state
+
+__all__ = ["CLICKS", "KEYFRAME_COLUMNS", "PARTS_SET", "Keyframe", "correct_part",
+           "keyframes_shape", "read_keyframes", "track_with_keyframes", "triangulate_clicks",
+           "write_keyframes"]
+
+KEYFRAME_COLUMNS = POSE_COLUMNS + ("parts",)
+PARTS_SET = ("body", "left_wing", "right_wing")
+#: the landmarks a user clicks to set each part
+CLICKS = {"body": ("head", "tail"), "left_wing": ("tip", "edge"),
+          "right_wing": ("tip", "edge")}
+
+
+@dataclass
+class Keyframe:
+    frame: int
+    state: np.ndarray  # (15,)
+    parts: tuple[str, ...]
+
+
+def triangulate_clicks(cameras, clicks: dict[str, dict], part: str, *,
+                       max_error_px: float | None = None) -> dict[str, np.ndarray]:
+    """World points of a part's clicked landmarks: ``clicks[landmark][camera index]`` is a
+    pixel (u, v); each landmark needs two or more views."""
+    names = CLICKS[part]
+    if max_error_px is None:
+        max_error_px = max(4.0, 0.015 * max(max(c.width, c.height) for c in cameras))
+    px = np.full((len(cameras), len(names), 2), np.nan)
+    for j, name in enumerate(names):
+        for c, uv in (clicks.get(name) or {}).items():
+            c = int(c)
+            if not 0 <= c < len(cameras):
+                raise RecordingError(f"clicks: camera {c} out of range (0-{len(cameras) - 1})")
+            px[c, j] = np.asarray(uv, float)
+    X, err = triangulate(cameras, px)
+    out = {}
+    for j, name in enumerate(names):
+        views = int(np.all(np.isfinite(px[:, j]), axis=1).sum())
+        if views < 2:
+            raise RecordingError(f"clicks: the {part}'s {name} is in {views} view"
+                                 f"{'s' if views != 1 else ''}; click it in two or more")
+        if not err[j] <= max_error_px:
+            raise RecordingError(f"clicks: the {part}'s {name} does not triangulate (its "
+                                 f"views' rays miss by {err[j]:.1f} px, at most "
+                                 f"{max_error_px:.1f} expected)")
+        out[name] = X[j]
+    return out
+
+
+def correct_part(model: FlyModel, x: np.ndarray, part: str, points: dict[str, np.ndarray]
+                 ) -> np.ndarray:
+    """State x with ``part`` set from its world landmarks (``CLICKS[part]``).
+
+    The body: its axis from tail to head, turned from the current axis by the smallest
+    rotation (two points do not give the roll, which stays), its middle between them; the
+    wings keep their pose relative to the body. A wing: its span from the hinge to the tip,
+    its chord towards the clicked leading-edge point.
+    """
+    x = np.asarray(x, float).copy()
+    T, qb, _, _ = split_state(x)
+    Rb = Rotation.from_quat(qb)
+    s = model.shape
+    if part == "body":
+        head, tail = points["head"], points["tail"]
+        axis = head - tail
+        if not np.linalg.norm(axis) > 0:
+            raise RecordingError("clicks: head and tail coincide")
+        axis /= np.linalg.norm(axis)
+        old = Rb.apply((s.head_tip - s.tail) / np.linalg.norm(s.head_tip - s.tail))
+        turn = _smallest_rotation(old, axis)
+        Rb2 = turn * Rb
+        x[0:3] = 0.5 * (head + tail) - Rb2.apply(0.5 * (s.head_tip + s.tail))
+        x[3:7] = Rb2.as_quat()
+        return normalize_state(x)
+    if part not in ("left_wing", "right_wing"):
+        raise RecordingError(f"clicks: unknown part {part!r}; expected one of {PARTS_SET}")
+    hinge = model.transform(x, part, np.zeros((1, 3)))[0]
+    u = Rb.inv().apply(points["tip"] - hinge)
+    e = Rb.inv().apply(points["edge"] - hinge)
+    if not np.linalg.norm(u) > 0:
+        raise RecordingError(f"clicks: the {part}'s tip is at its hinge")
+    u /= np.linalg.norm(u)
+    c = e - (e @ u) * u
+    if not np.linalg.norm(c) > 1e-3 * np.linalg.norm(e):
+        raise RecordingError(f"clicks: the {part}'s edge point lies on its span; click a "
+                             "point on the leading edge, off the line from hinge to tip")
+    c /= np.linalg.norm(c)
+    ywing = u if part == "right_wing" else -u
+    R = np.column_stack([c, ywing, np.cross(c, ywing)])
+    sl = slice(7, 11) if part == "left_wing" else slice(11, 15)
+    x[sl] = Rotation.from_matrix(R).as_quat()
+    return normalize_state(x)
+
+
+def _smallest_rotation(a: np.ndarray, b: np.ndarray) -> Rotation:
+    """The rotation by the smallest angle taking unit vector a to unit vector b."""
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.clip(a @ b, -1.0, 1.0))
+    if s < 1e-12:
+        if c > 0:
+            return Rotation.identity()
+        perp = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.cross(a, [0.0, 1.0, 0.0])
+        return Rotation.from_rotvec(np.pi * perp / np.linalg.norm(perp))
+    return Rotation.from_rotvec(axis / s * np.arctan2(s, c))
+
+
+def read_keyframes(path: str | Path, *, n_frames: int | None = None,
+                   first_frame: int = 0) -> dict[int, Keyframe]:
+    """Keyframes of ``keyframes.csv``: frame -> Keyframe. One-line errors for unknown or
+    missing columns, frames outside the recording (when ``n_frames`` is given), repeated
+    frames, non-finite poses and unknown parts."""
+    path = Path(path)
+    rows = read_csv_rows(path, what="keyframes file")
+    if not rows:
+        raise RecordingError(f"{path}: empty keyframes file; expected the header "
+                             f"{','.join(KEYFRAME_COLUMNS)}")
+    header = [c.strip() for c in rows[0]]
+    unknown = [c for c in header if c not in KEYFRAME_COLUMNS]
+    if unknown:
+        raise RecordingError(f"{path}: unknown column {unknown[0]!r}; a keyframes file has "
+                             f"the columns {','.join(KEYFRAME_COLUMNS)}")
+    missing = [c for c in KEYFRAME_COLUMNS if c not in header]
+    if missing:
+        raise RecordingError(f"{path}: missing column {missing[0]!r}; a keyframes file has "
+                             f"the columns {','.join(KEYFRAME_COLUMNS)}")
+    idx = {c: header.index(c) for c in KEYFRAME_COLUMNS}
+    out: dict[int, Keyframe] = {}
+    for line, r in enumerate(rows[1:], start=2):
+        if not any(v.strip() for v in r):
+            continue
+        try:
+            frame_f = float(r[idx["frame"]])
+            state = np.array([float(r[idx[c]]) for c in POSE_COLUMNS[2:]])
+        except (ValueError, IndexError):
+            raise RecordingError(f"{path}: line {line}: expected numbers in the pose "
+                                 "columns") from None
+        if not frame_f == round(frame_f):
+            raise RecordingError(f"{path}: line {line}: frame {frame_f} is not a whole number")
+        frame = int(frame_f)
+        if n_frames is not None and not first_frame <= frame < n_frames:
+            raise RecordingError(f"{path}: line {line}: frame {frame} is outside the "
+                                 f"recording (frames {first_frame}-{n_frames - 1})")
+        if not np.all(np.isfinite(state)):
+            raise RecordingError(f"{path}: line {line}: the pose has empty or NaN cells")
+        for sl in (slice(3, 7), slice(7, 11), slice(11, 15)):
+            nq = np.linalg.norm(state[sl])
+            if not abs(nq - 1.0) < 1e-3:
+                raise RecordingError(f"{path}: line {line}: a quaternion has norm {nq:.4f}; "
+                                     "expected unit quaternions")
+        parts = tuple(p for p in r[idx["parts"]].strip().split("+") if p)
+        bad = [p for p in parts if p not in PARTS_SET]
+        if bad or not parts:
+            raise RecordingError(f"{path}: line {line}: parts {r[idx['parts']]!r}; expected "
+                                 f"some of {'+'.join(PARTS_SET)}")
+        if frame in out:
+            raise RecordingError(f"{path}: line {line}: frame {frame} has a keyframe already")
+        out[frame] = Keyframe(frame, normalize_state(state), parts)
+    return dict(sorted(out.items()))
+
+
+def write_keyframes(path: str | Path, keyframes: dict[int, Keyframe], fps: float) -> Path:
+    """Write keyframes (sorted by frame) to ``path``, atomically."""
+    path = Path(path)
+    kfs = [keyframes[k] for k in sorted(keyframes)]
+    data = {"frame": np.array([k.frame for k in kfs], int),
+            "time_s": np.array([k.frame / fps for k in kfs], float)}
+    state = np.array([k.state for k in kfs], float).reshape(-1, 15)
+    for i, c in enumerate(POSE_COLUMNS[2:]):
+        data[c] = state[:, i]
+    data["parts"] = np.array(["+".join(k.parts) for k in kfs], dtype=object)
+    write_table(path, KEYFRAME_COLUMNS, data)
+    return path
+
+
+def _fit_cost(result, i: int) -> float:
+    """How badly frame i of a track fits its images (lower is better): frames without a
+    fit last, then the edge residual (px) inflated by the silhouettes' missing overlap."""
+    from .track import STATUSES
+
+    rank = STATUSES.index(result.status[i])
+    if rank >= 2:
+        return 1e6 * rank
+    iou = np.nanmean(result.iou[i]) if np.any(np.isfinite(result.iou[i])) else 0.0
+    r = result.residual_px[i]
+    return float((r if np.isfinite(r) else 1e3) / max(iou, 0.05))
+
+
+def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, prior=None,
+                         config=None, shape=None, progress=None):
+    """Track ``frames`` of ``rec`` with every keyframe as an anchor (module docstring).
+
+    Returns one TrackResult over ``frames``; its ``keyframes`` lists the anchored frames.
+    """
+    from dataclasses import replace as dc_replace
+
+    from .track import track_recording
+
+    anchors = {k: kf.state for k, kf in keyframes.items() if k in frames}
+    if not anchors:
+        raise RecordingError(f"keyframes: none of the keyframes ({_span(keyframes)}) is in "
+                             f"the tracked frames {frames.start}:{frames.stop}")
+    fwd = track_recording(rec, frames=frames, prior=prior, config=config, shape=shape,
+                          anchors=anchors, progress=progress)
+    shape = fwd.shape
+    rows = {int(k): (fwd, i) for i, k in enumerate(fwd.frames)}
+    keys = sorted(anchors)
+    lows = [frames.start] + [k + 1 for k in keys[:-1]]
+    notes = list(fwd.view_notes)
+    for k, lo in zip(keys, lows, strict=True):
+        if k - 1 < lo:
+            continue
+        back = track_recording(rec, frames=range(k, lo - 1, -1), prior=prior, config=config,
+                               shape=shape, anchors={k: anchors[k]}, progress=progress)
+        notes += [n for n in back.view_notes if n not in notes]
+        for i, f in enumerate(back.frames):
+            f = int(f)
+            if f == k or f not in rows or _fit_cost(back, i) < _fit_cost(*rows[f]):
+                rows[f] = (back, i)
+    order = sorted(rows)
+    pick = [rows[f] for f in order]
+
+    def stack(name):
+        return np.asarray([getattr(r, name)[i] for r, i in pick])
+
+    return dc_replace(
+        fwd, frames=np.asarray(order, int), state=stack("state"),
+        covariance=stack("covariance"), residual_px=stack("residual_px"),
+        correspondences=stack("correspondences"), iou=stack("iou"),
+        status=[r.status[i] for r, i in pick], iterations=stack("iterations"),
+        used_prior=stack("used_prior"), view_notes=notes, keyframes=keys)
+
+
+def keyframes_shape(path: str | Path):
+    """The fly shape the keyframes in ``path`` were set with: that of the track beside
+    them (its track.h5), or None (the tracker's own start then gives it)."""
+    import json
+
+    import h5py
+
+    from .model import FlyShape
+
+    h5 = Path(path).parent / "track.h5"
+    if not h5.exists():
+        return None
+    with h5py.File(h5, "r") as f:
+        return FlyShape(**json.loads(f.attrs["shape"])) if "shape" in f.attrs else None
+
+
+def _span(keyframes) -> str:
+    ks = sorted(keyframes)
+    return f"frames {ks[0]}-{ks[-1]}" if ks else "none"
