@@ -9,7 +9,6 @@ import threading
 
 import numpy as np
 import pytest
-from helpers import run_cli
 from scipy.spatial.transform import Rotation
 
 from flytrack.io import POSE_COLUMNS, load_recording, read_csv_columns
@@ -18,6 +17,8 @@ from flytrack.model import FlyModel
 from flytrack.review import ReviewSession, make_server
 from flytrack.track import track_recording
 from flytrack.track_output import write_track
+
+from helpers import run_cli
 
 K = 8  # the frame corrected
 N = 18
