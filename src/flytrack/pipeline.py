@@ -16,6 +16,7 @@ import multiprocessing
 import os
 import queue
 import sys
+import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -117,6 +118,10 @@ def _can_fork(rec: Recording) -> bool:
     if not sys.platform.startswith("linux"):
         return False
     if not all(getattr(src, "fork_safe", False) for src in rec.frames):
+        return False
+    # a fork from a worker thread (a re-track started by the review page's server) can copy
+    # a lock another thread holds into the child, which then waits on it for ever
+    if threading.current_thread() is not threading.main_thread():
         return False
     return not multiprocessing.current_process().daemon
 
