@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flytrack.evaluate import QUANTITIES, evaluate_against_truth
+from flytrack.evaluate import QUANTITIES, evaluate_against_truth, flag_line, flag_scores
 from flytrack.io import load_recording
 from flytrack.prior import default_database
 from flytrack.synth import SynthConfig, synthesize
@@ -43,6 +43,7 @@ def run(scenario: str, seed: int, frames: int, prior, tmp: Path, auto_init: bool
     res = evaluate_against_truth(rec_dir / "track", rec_dir / "truth.csv")
     res["fps"] = result.n / dt
     res["ok_frames"] = sum(s == "ok" for s in result.status)
+    res["flags"] = flag_scores(rec_dir / "track", rec_dir / "truth_kinematics.csv")
     return res
 
 
@@ -62,14 +63,18 @@ def main() -> None:
     cols = QUANTITIES + ("worst_wing_deg",)
     print(f"{'scenario':10s} {'seed':>5s} " + " ".join(f"{c[:9]:>9s}" for c in cols)
           + f" {'ok':>4s} {'fps':>5s}")
+    flags = []
     with tempfile.TemporaryDirectory() as tmp:
         for scenario in args.scenarios:
             rows = []
             for seed in args.seeds:
                 r = run(scenario, seed, args.frames, prior, Path(tmp), args.auto_init)
                 rows.append(r)
+                flags.append(r["flags"])
+                f = r["flags"]
                 print(f"{scenario:10s} {seed:5d} " + " ".join(f"{r[c]:9.2f}" for c in cols)
-                      + f" {r['ok_frames']:4d} {r['fps']:5.1f}", flush=True)
+                      + f" {r['ok_frames']:4d} {r['fps']:5.1f}  wrong {f['wrong']}, flagged "
+                      f"{f['wrong_flagged']} of them and {f['right_flagged']} right", flush=True)
             mean = {c: float(np.mean([r[c] for r in rows])) for c in cols}
             lim = LIMITS.get(scenario, {})
             verdict = all(mean[c] <= v for c, v in lim.items())
@@ -78,6 +83,7 @@ def main() -> None:
             if scenario == "escape":
                 lost = sum(r["worst_wing_deg"] > 30 for r in rows)
                 print(f"escape: recordings with a wing more than 30 deg off: {lost}")
+    print(flag_line(flags))
 
 
 if __name__ == "__main__":

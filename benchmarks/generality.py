@@ -18,12 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from flytrack.evaluate import compare_kinematics
+from flytrack.evaluate import compare_kinematics, flag_line, flag_scores
 from flytrack.io import load_recording
 from flytrack.kinematics import pose_kinematics
 from flytrack.prior import default_database, read_pose_csv
 from flytrack.synth import SynthConfig, synthesize
 from flytrack.track import track_recording
+from flytrack.track_output import write_track
 
 VARIANTS = {
     "default": {},
@@ -49,6 +50,7 @@ def main() -> None:
     print(f"generality: {args.frames} frames, seeds {args.seeds}")
     print(f"{'variant':22s} {'seed':>5s} {'pos%BL':>7s} {'roll':>6s} {'stroke':>7s} "
           f"{'dev':>6s} {'aoa':>6s} {'worst':>6s} {'ok':>8s} {'fps':>5s}")
+    flags = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.variants:
             for seed in args.seeds:
@@ -60,6 +62,9 @@ def main() -> None:
                 t0 = time.perf_counter()
                 res = track_recording(rec, prior=prior)
                 dt = time.perf_counter() - t0
+                write_track(res, rec_dir / "track", up=rec.up)
+                f = flag_scores(rec_dir / "track", rec_dir / "truth_kinematics.csv")
+                flags.append(f)
                 truth = read_pose_csv(rec_dir / "truth.csv")[:res.n]
                 length = 2.5 * kw.get("shape_scale", 1.0)
                 e = compare_kinematics(pose_kinematics(res.state, rec.fps),
@@ -68,9 +73,14 @@ def main() -> None:
                 print(f"{name:22s} {seed:5d} {e['position_pct_bl']:7.2f} {e['roll']:6.2f} "
                       f"{e['stroke']:7.2f} {e['deviation']:6.2f} {e['aoa']:6.2f} "
                       f"{e['worst_wing_deg']:6.1f} {f'{ok}/{res.n}':>8s} {res.n / dt:5.1f}"
+                      f"  wrong {f['wrong']} flagged {f['wrong_flagged']}/{f['right_flagged']}"
                       + ("  LOST" if e["worst_wing_deg"] > 30 else ""), flush=True)
                 if not np.isfinite(e["stroke"]):
                     print("  (no wing scored)")
+
+
+    print(flag_line(flags))
+    print("flagged column: wrong frames flagged / right frames flagged")
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ import h5py
 import numpy as np
 
 from flytrack.errors import FlytrackError
-from flytrack.evaluate import frame_errors, read_kinematics
+from flytrack.evaluate import flag_line, flag_scores, frame_errors, read_kinematics
 from flytrack.io import load_recording
 from flytrack.prior import default_database
 from flytrack.synth import SynthConfig, synthesize
@@ -120,6 +120,7 @@ def run(flight: Path, seed: int, init: str, prior, tmp: Path, views) -> dict:
     dt = time.perf_counter() - t0
     write_track(result, rec_dir / "track", up=rec.up)
     res = score(rec_dir / "track", rec_dir, body or 2.5)
+    res["flags"] = flag_scores(rec_dir / "track", rec_dir / "truth_kinematics.csv")
     res["fps"] = result.n / dt
     iou = np.asarray(result.iou, float)
     res["iou"] = float(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan")
@@ -174,7 +175,8 @@ def main() -> None:
                for r in summary]
         print(f"limits (bias-removed) {LIMITS}, no wrong frame: met in {sum(met)} of "
               f"{len(summary)} runs")
-        print("flagged column: wrong frames flagged / right frames flagged")
+        print("flagged column: wrong frames flagged / right frames flagged (in >= 2 views)")
+        print(flag_line([r["flags"] for r in summary]) + " (every frame)")
 
 
 if __name__ == "__main__":

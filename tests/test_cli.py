@@ -87,13 +87,23 @@ def test_track_writes_pose_h5_and_kinematics(small_recording, tmp_path, capsys):
 
     with (out / "pose.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == 6 and list(rows[0])[-2:] == ["residual_px", "status"]
-    assert rows[0]["status"] in ("ok", "poor_fit", "predicted", "lost")
+    assert len(rows) == 6 and list(rows[0])[-5:] == [
+        "residual_px", "status", "body_status", "left_wing_status", "right_wing_status"]
+    for r in rows:
+        assert r["status"] in ("ok", "poor_fit", "predicted", "lost")
+        parts = [r[c] for c in ("body_status", "left_wing_status", "right_wing_status")]
+        assert (r["status"] == "ok") == all(p == "ok" for p in parts)
     with h5py.File(out / "track.h5") as f:
         assert f["state"].shape == (6, 15) and f["covariance"].shape == (6, 15, 15)
         assert f["correspondences"].shape == (6, 3)
     with (out / "kinematics.csv").open() as fh:
-        assert next(csv.reader(fh))[5:8] == ["body_roll_deg", "body_pitch_deg", "body_yaw_deg"]
+        kin = list(csv.reader(fh))
+    assert kin[0][5:8] == ["body_roll_deg", "body_pitch_deg", "body_yaw_deg"]
+    assert kin[0][-1] == "quality" and len(kin) == 7
+    assert [r[-1] for r in kin[1:]] == [
+        "ok" if r["status"] == "ok" else r["status"] if r["status"] in ("predicted", "lost")
+        else "+".join(p for p in ("body", "left_wing", "right_wing")
+                      if r[f"{p}_status"] != "ok") for r in rows]
     code, _, err = run(["track", str(small_recording), "-o", str(out)], capsys)
     assert code == 2 and "already holds pose.csv" in err
 

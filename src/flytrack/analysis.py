@@ -25,6 +25,8 @@ __all__ = ["KINEMATICS_OUTPUTS", "TrackPoses", "file_checksum", "kinematics_from
            "read_track", "run_kinematics"]
 
 KINEMATICS_OUTPUTS = ("kinematics.csv", "strokes.csv", "summary.json", "kinematics.h5")
+#: strokes.csv: the stroke table, and how many of the stroke's frames are flagged
+STROKES_FILE_COLUMNS = STROKE_COLUMNS + ("flagged_frames",)
 _STATES = POSE_COLUMNS[2:]
 
 
@@ -126,15 +128,58 @@ def run_kinematics(out: str | Path, *, fps: float | None = None, up=None,
                              "body_cutoff_hz": body_cutoff_hz} if smooth else None)
     summary["warnings"] = messages
     summary["unusable_views"] = track_meta(out).get("view_notes", [])
-    write_table(out / "kinematics.csv", KINEMATICS_COLUMNS, kin)
+    quality = frame_quality(out, poses.frames)
+    summary["flagged_frames"] = int(sum(q != "ok" for q in quality))
+    write_table(out / "kinematics.csv", KINEMATICS_COLUMNS + ("quality",),
+                {**kin, "quality": np.asarray(quality, dtype=object)})
+    for r in strokes:
+        r["flagged_frames"] = _flagged_in(quality, poses.frames, r)
     table = {c: np.array([r[c] for r in strokes], dtype=object if c == "wing" else None)
-             for c in STROKE_COLUMNS}
-    write_table(out / "strokes.csv", STROKE_COLUMNS, table if strokes else
-                {c: np.zeros(0) for c in STROKE_COLUMNS})
+             for c in STROKES_FILE_COLUMNS}
+    write_table(out / "strokes.csv", STROKES_FILE_COLUMNS, table if strokes else
+                {c: np.zeros(0) for c in STROKES_FILE_COLUMNS})
     with atomic_path(out / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
     _write_kinematics_h5(out, kin, strokes, summary)
     return summary
+
+
+def frame_quality(out: str | Path, frames) -> list[str]:
+    """Per frame of ``frames``: ``ok``, the flagged parts joined by ``+`` (``left_wing``,
+    ``body+right_wing``), or ``predicted`` / ``lost``; from the statuses in pose.csv (a
+    frame not in it is ``lost``; a pose.csv without per-part columns gives ``poor_fit``)."""
+    from .quality import PART_STATUS_COLUMNS
+
+    pose = Path(out) / "pose.csv"
+    by_frame: dict[int, str] = {}
+    if pose.exists():
+        cols = read_csv_columns(pose, ("frame",), what="pose file",
+                                optional_text=("status", *PART_STATUS_COLUMNS))
+        status = cols.get("status") or ["ok"] * len(cols["frame"])
+        for i, f in enumerate(cols["frame"].astype(int)):
+            st = status[i]
+            if st in ("ok", "predicted", "lost"):
+                by_frame[f] = st
+                continue
+            parts = [c[: -len("_status")] for c in PART_STATUS_COLUMNS
+                     if c in cols and cols[c][i] != "ok"]
+            by_frame[f] = "+".join(parts) or st
+    return [by_frame.get(int(f), "lost") for f in frames]
+
+
+def _flagged_in(quality: list[str], frames, stroke: dict) -> int:
+    """How many frames of a stroke (start_frame..end_frame) have a flag on its wing, the
+    body, or the whole frame."""
+    f0 = int(frames[0])
+    side = f"{stroke['wing']}_wing"
+    n = 0
+    for k in range(int(stroke["start_frame"]), int(stroke["end_frame"]) + 1):
+        i = k - f0
+        if 0 <= i < len(quality) and quality[i] != "ok":
+            parts = quality[i].split("+")
+            n += "body" in parts or side in parts or parts[0] in ("predicted", "lost",
+                                                                   "poor_fit")
+    return n
 
 
 def track_meta(out: str | Path) -> dict:

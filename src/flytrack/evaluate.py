@@ -28,6 +28,7 @@ from .kinematics import KINEMATICS_COLUMNS, landmark_kinematics, pose_kinematics
 from .model import LANDMARKS, FlyModel, FlyShape
 
 __all__ = ["ERROR_COLUMNS", "EVALUATION_OUTPUTS", "QUANTITIES", "accuracy_table",
+           "flag_line", "flag_scores",
            "compare_kinematics", "evaluate_against_truth", "evaluate_track", "frame_errors",
            "read_kinematics", "read_reference", "read_xyzpts", "write_evaluation"]
 
@@ -119,6 +120,48 @@ def _table(err: dict[str, np.ndarray]) -> dict[str, float]:
 def compare_kinematics(est: dict, truth: dict, body_length: float) -> dict[str, float]:
     """r.m.s. errors (QUANTITIES) of estimated against true kinematics, matched by frame."""
     return _table(frame_errors(est, truth, body_length))
+
+
+def flag_scores(track_dir: str | Path, truth_kinematics: str | Path) -> dict[str, int]:
+    """How well a track's statuses tell its wrong frames from its right ones.
+
+    A frame is wrong when either wing's stroke or deviation is more than 30 deg off the
+    truth, or the body roll more than 20 deg (raw errors of kinematics.csv; a frame not
+    scored counts as wrong); flagged when its pose.csv status is not ``ok``. Returns the
+    counts ``frames``, ``wrong``, ``wrong_flagged``, ``right_flagged``.
+    """
+    from .io import read_csv_columns
+
+    track_dir = Path(track_dir)
+    pose = read_csv_columns(track_dir / "pose.csv", ("frame",), what="pose file",
+                            text=("status",))
+    status = dict(zip(pose["frame"].astype(int).tolist(), pose["status"], strict=True))
+    est, truth = read_kinematics(track_dir / "kinematics.csv"), read_kinematics(truth_kinematics)
+    ie = {int(f): i for i, f in enumerate(est["frame"])}
+    it = {int(f): i for i, f in enumerate(truth["frame"])}
+    frames = sorted(set(status) & set(ie) & set(it))
+    wrong = np.zeros(len(frames), bool)
+    for key, limit in [(f"{s}_{q}_deg", 30.0) for s in ("left", "right")
+                       for q in ("stroke", "deviation")] + [("body_roll_deg", 20.0)]:
+        e = _wrap(np.asarray(est[key])[[ie[f] for f in frames]]
+                  - np.asarray(truth[key])[[it[f] for f in frames]])
+        wrong |= ~(np.abs(e) <= limit)
+    flagged = np.array([status[f] != "ok" for f in frames], bool)
+    return {"frames": len(frames), "wrong": int(wrong.sum()),
+            "wrong_flagged": int((wrong & flagged).sum()),
+            "right_flagged": int((~wrong & flagged).sum())}
+
+
+def flag_line(scores: list[dict]) -> str:
+    """Pooled recall and false alarms of :func:`flag_scores` results, as one line."""
+    n = sum(s["frames"] for s in scores)
+    w = sum(s["wrong"] for s in scores)
+    wf = sum(s["wrong_flagged"] for s in scores)
+    rf = sum(s["right_flagged"] for s in scores)
+    recall = wf / w if w else float("nan")
+    false = rf / (n - w) if n > w else float("nan")
+    return (f"flags: {w} of {n} frames wrong; {recall:.1%} of them flagged (at least 95 % "
+            f"wanted), {false:.1%} of the right ones (at most 10 %)")
 
 
 def _header(path: Path) -> list[str]:

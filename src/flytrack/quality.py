@@ -98,56 +98,101 @@ def frame_evidence(x: np.ndarray, prev: np.ndarray | None, dt: float, targets, m
 
 @dataclass(frozen=True)
 class QualityConfig:
-    """Thresholds of the per-part statuses (measured: README, "Quality flags")."""
+    """Thresholds of the per-part statuses (measured: README, "Quality flags").
 
-    min_wing_precision: float = 0.6
-    min_body_precision: float = 0.8
-    min_body_recall: float = 0.6
-    max_residual_px: float = 3.0
-    max_uncovered: float = 0.5
-    max_body_rate_deg_s: float = 2.0e4
-    max_wing_speed_deg_s: float = 3.0e5
+    A wing is flagged when its precision is below ``min_wing_precision``, its matched
+    edges below ``min_wing_edges``, or it turned faster than ``max_wing_speed_deg_s`` from
+    the previous frame (faster than a wing's flip at the reversals); and when more
+    than ``max_uncovered`` of the appendage pixels are covered by neither wing, the wing
+    that explains less of them (the lower precision, or any below ``doubt_precision``).
+    The body is flagged when both wings are, when more than ``max_uncovered_body`` of the
+    appendage pixels are uncovered, or when it turned faster than ``max_body_rate_deg_s``
+    (above the tracker's own bound, TrackConfig.max_body_rate_deg_s: fires only without it).
+    The edge residuals are evidence but no rule: in pixels, they grow with the fly's size in
+    the image and with how unlike the model it is, wrong or right.
+    """
+
+    min_wing_precision: float = 0.55
+    min_wing_edges: float = 0.12
+    max_wing_speed_deg_s: float = 6.0e5
+    max_uncovered: float = 0.45
+    doubt_precision: float = 0.8
+    max_uncovered_body: float = 0.6
+    max_body_rate_deg_s: float = 3.5e4
 
 
 def part_statuses(evidence: dict[str, np.ndarray], status: list[str],
                   cfg: QualityConfig | None = None) -> dict[str, list[str]]:
     """Per-part statuses (``PART_STATUS_COLUMNS``) and the frame's ``status`` of a track.
 
-    A part is ``ok`` when its evidence is within every bound, ``poor_fit`` otherwise; a
-    frame whose fit was not made (``predicted``, ``lost``) keeps that status for every part.
-    The frame's status is ``ok`` only when all three parts are.
+    A part is ``ok`` when its evidence is within every bound (:class:`QualityConfig`),
+    ``poor_fit`` otherwise; a frame whose fit was not made (``predicted``, ``lost``) keeps
+    that status for every part. ``status`` holds the tracker's per-frame outcome: ``ok``,
+    ``poor_fit`` or ``fitted`` (a fit, judged here), ``predicted`` or ``lost``. The frame's
+    status is ``ok`` only when all three parts are. Missing evidence (NaN) flags nothing.
     """
     cfg = cfg or QualityConfig()
     n = len(status)
 
-    def get(name):
-        return np.asarray(evidence.get(name, np.full(n, np.nan)), float)
+    def get(name, fill):
+        v = np.asarray(evidence.get(name, np.full(n, np.nan)), float)
+        return np.where(np.isfinite(v), v, fill)
 
-    def above(name, limit):  # NaN (no evidence) does not flag
-        v = get(name)
-        return np.isfinite(v) & (v > limit)
-
-    def below(name, limit):
-        v = get(name)
-        return np.isfinite(v) & (v < limit)
-
-    bad = {
-        "body": below("body_precision", cfg.min_body_precision)
-        | below("body_recall", cfg.min_body_recall)
-        | above("body_residual_px", cfg.max_residual_px)
-        | above("body_rate_deg_s", cfg.max_body_rate_deg_s),
-    }
-    for side in ("left_wing", "right_wing"):
-        bad[side] = (below(f"{side}_precision", cfg.min_wing_precision)
-                     | above(f"{side}_residual_px", cfg.max_residual_px)
-                     | above(f"{side}_speed_deg_s", cfg.max_wing_speed_deg_s)
-                     | above("uncovered", cfg.max_uncovered))
+    unc = get("uncovered", 0.0)
+    prec = {s: get(f"{s}_precision", 1.0) for s in ("left_wing", "right_wing")}
+    bad = {}
+    for side, other in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
+        doubt = (prec[side] <= prec[other]) | (prec[side] < cfg.doubt_precision)
+        bad[side] = ((prec[side] < cfg.min_wing_precision)
+                     | (get(f"{side}_edges", 1.0) < cfg.min_wing_edges)
+                     | (get(f"{side}_speed_deg_s", 0.0) > cfg.max_wing_speed_deg_s)
+                     | ((unc > cfg.max_uncovered) & doubt))
+    bad["body"] = ((bad["left_wing"] & bad["right_wing"]) | (unc > cfg.max_uncovered_body)
+                   | (get("body_rate_deg_s", 0.0) > cfg.max_body_rate_deg_s))
     out = {}
-    fitted = np.array([s in ("ok", "poor_fit") for s in status], bool)
+    fitted = np.array([s in ("ok", "poor_fit", "fitted") for s in status], bool)
     for p, col in zip(PARTS3, PART_STATUS_COLUMNS, strict=True):
         out[col] = [("poor_fit" if b else "ok") if f else s
                     for b, f, s in zip(bad[p], fitted, status, strict=True)]
     out["status"] = [s if not f else ("ok" if all(out[c][i] == "ok"
                                                   for c in PART_STATUS_COLUMNS) else "poor_fit")
                      for i, (s, f) in enumerate(zip(status, fitted, strict=True))]
+    return out
+
+
+def judge_poses(rec, frames, states: np.ndarray, shape, *, cfg: QualityConfig | None = None,
+                register_cfg=None, segment_cfg=None) -> dict:
+    """Evidence and statuses of given poses (one per frame of ``frames``) on a recording's
+    images, as the tracker judges its own fits: ``{"evidence": {...}, "status": [...],
+    <part>_status: [...]}``. For poses from elsewhere (another tracker, hand digitizing)
+    or held fixed."""
+    from .init import registration_model
+    from .pipeline import segmented_frames
+    from .recover import part_masks
+    from .register import RegisterConfig, register
+    from .segment import SegmentConfig, make_segmenters
+
+    rc = register_cfg or RegisterConfig()
+    model = registration_model(shape)
+    segs = make_segmenters(rec, segment_cfg or SegmentConfig())
+    states = np.asarray(states, float)
+    ev = {n: np.full(len(states), np.nan) for n in EVIDENCE}
+    status = []
+    prev = None
+    for i, (_, targets) in enumerate(segmented_frames(rec, list(frames), segs, rc,
+                                                      read_workers=1)):
+        x = states[i]
+        if not np.all(np.isfinite(x)) or sum(t is not None for t in targets) < 2:
+            status.append("lost" if not np.all(np.isfinite(x)) else "predicted")
+            prev = None
+            continue
+        masks = part_masks(model, x, rec.cameras, targets)
+        corr = register(model, x, rec.cameras, targets, rc)
+        for n, v in frame_evidence(x, prev, 1.0 / rec.fps, targets, masks, corr,
+                                   rc.max_points_per_group).items():
+            ev[n][i] = v
+        status.append("fitted")
+        prev = x
+    out = part_statuses(ev, status, cfg)
+    out["evidence"] = ev
     return out

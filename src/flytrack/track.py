@@ -26,6 +26,7 @@ from .io import Recording
 from .model import FlyModel, FlyShape, body_turn_deg
 from .pipeline import segmented_frames
 from .prior import MotionDatabase, constant_velocity
+from .quality import EVIDENCE, PART_STATUS_COLUMNS, QualityConfig, frame_evidence, part_statuses
 from .recover import (
     RecoverConfig,
     check_wings,
@@ -58,8 +59,8 @@ class TrackConfig:
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
-    poor_residual_px: float = 2.0
-    poor_iou: float = 0.6
+    # the per-part statuses' thresholds (quality.py)
+    quality: QualityConfig = field(default_factory=QualityConfig)
     max_predicted: int = 10
     # threads decoding frames (0: read and segment in turn, in the tracker's thread), and
     # whether to segment in a child process where possible (pipeline.py)
@@ -102,6 +103,10 @@ class TrackResult:
     view_notes: list = field(default_factory=list)
     #: frames whose pose a person set (keyframes.py), kept as set
     keyframes: list = field(default_factory=list)
+    #: per-part statuses (quality.PART_STATUS_COLUMNS -> list of N) and their evidence
+    #: (quality.EVIDENCE -> (N,) arrays)
+    part_status: dict = field(default_factory=dict)
+    evidence: dict = field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -306,9 +311,12 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     message = ""
     done = []
 
-    def keep(k, x, P, rpx, nc, iou, st, it, prior_used):
+    evidence = []
+
+    def keep(k, x, P, rpx, nc, iou, st, it, prior_used, ev):
         for out, v in ((states, x), (covs, P), (res, rpx), (ncorr, nc), (ious, iou),
-                       (status, st), (iters, it), (used, prior_used), (done, k)):
+                       (status, st), (iters, it), (used, prior_used), (done, k),
+                       (evidence, ev)):
             out.append(v)
         if progress is not None:
             progress(1)
@@ -335,8 +343,11 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 corr = register(model, x, cams, targets, cfg.register)
                 nc = corr.per_camera(n_cam)
                 rpx = mean_residual_px(model, x, corr) if len(corr) else float("nan")
-                iou = silhouette_iou(part_masks(model, x, cams, targets), targets)
-                keep(k, x, P, rpx, nc, iou, "ok", 0, False)
+                masks = part_masks(model, x, cams, targets)
+                iou = silhouette_iou(masks, targets)
+                ev = frame_evidence(x, None, dt, targets, masks, corr,
+                                    cfg.register.max_points_per_group)
+                keep(k, x, P, rpx, nc, iou, "ok", 0, False, ev)
                 t_wait = time.perf_counter()
                 continue
             if model is None:
@@ -395,6 +406,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 st = "lost" if run_predicted > cfg.max_predicted else "predicted"
                 iou = np.full(n_cam, np.nan)
                 rpx = float("nan")
+                ev = dict.fromkeys(EVIDENCE, np.nan)
             else:
                 if not first and cfg.max_body_rate_deg_s is not None:
                     upd, slowed = _limit_body_rate(model, upd, x_pred, P_pred, states[-1], dt,
@@ -408,17 +420,26 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                     masks = part_masks(model, x, cams, targets)
                 iou = silhouette_iou(masks, targets)
                 rpx = upd.residual_px
-                bad = rpx > cfg.poor_residual_px or np.nanmean(iou) < cfg.poor_iou
-                st = "poor_fit" if bad else "ok"
+                ev = frame_evidence(x, states[-1] if len(states) > hist_start else None, dt,
+                                    targets, masks, upd.corr,
+                                    cfg.register.max_points_per_group)
+                st = "fitted"  # ok or poor_fit: part_statuses decides from the evidence
             for c, why in unusable_views(model, x, cams, targets):
                 view_notes.append({"camera": rec.camera_names[c], "frame": int(k), "why": why})
             timing["quality"] += time.perf_counter() - t3
-            keep(k, x, P, rpx, nc, iou, st, upd.iterations, prior_used)
+            keep(k, x, P, rpx, nc, iou, st, upd.iterations, prior_used, ev)
             t_wait = time.perf_counter()
     except RecordingError as exc:
         if not done:
             raise
         message = f"stopped after frame {done[-1]}: {exc}"
+    ev = {n: np.array([e[n] for e in evidence], float) for n in EVIDENCE}
+    flags = part_statuses(ev, status, cfg.quality)
+    for i, k in enumerate(done):
+        if anchors is not None and k in anchors:  # a pose set by hand is ok as set
+            for c in ("status", *PART_STATUS_COLUMNS):
+                flags[c][i] = "ok"
+    status = flags.pop("status")
     return TrackResult(
         frames=np.asarray(done, int), fps=rec.fps,
         state=np.asarray(states).reshape(-1, 15), covariance=np.asarray(covs).reshape(-1, 15, 15),
@@ -426,4 +447,5 @@ def track_recording(rec: Recording, *, frames: range | None = None,
         iou=np.asarray(ious).reshape(-1, n_cam), status=status, iterations=np.asarray(iters),
         used_prior=np.asarray(used, bool), shape=shape if shape is not None else FlyShape(),
         camera_names=rec.camera_names, timing=timing, message=message, view_notes=view_notes,
+        part_status=flags, evidence=ev,
     )

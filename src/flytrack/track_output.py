@@ -15,11 +15,12 @@ import numpy as np
 from . import __version__
 from .analysis import KINEMATICS_OUTPUTS, TrackPoses, run_kinematics
 from .io import POSE_COLUMNS, atomic_path, check_outputs, write_table
+from .quality import PART_STATUS_COLUMNS
 from .track import TrackResult
 
 __all__ = ["OUTPUTS", "POSE_FILE_COLUMNS", "write_track"]
 
-POSE_FILE_COLUMNS = POSE_COLUMNS + ("residual_px", "status")
+POSE_FILE_COLUMNS = POSE_COLUMNS + ("residual_px", "status") + PART_STATUS_COLUMNS
 OUTPUTS = ("pose.csv", "track.h5") + KINEMATICS_OUTPUTS
 
 
@@ -44,6 +45,8 @@ def write_track(result: TrackResult, out: str | Path, *, up=(0.0, 0.0, 1.0),
         data[c] = result.state[:, i] if n else np.zeros(0)
     data["residual_px"] = result.residual_px
     data["status"] = np.asarray(result.status, dtype=object)
+    for c in PART_STATUS_COLUMNS:
+        data[c] = np.asarray(result.part_status.get(c, result.status), dtype=object)
     write_table(out / "pose.csv", POSE_FILE_COLUMNS, data)
     with atomic_path(out / "track.h5") as tmp:
         with h5py.File(tmp, "w") as f:
@@ -56,6 +59,12 @@ def write_track(result: TrackResult, out: str | Path, *, up=(0.0, 0.0, 1.0),
             f.create_dataset("iterations", data=result.iterations)
             f.create_dataset("used_prior", data=result.used_prior)
             f.create_dataset("status", data=np.asarray(result.status, dtype="S"))
+            for c in PART_STATUS_COLUMNS:
+                f.create_dataset(c, data=np.asarray(result.part_status.get(c, result.status),
+                                                    dtype="S"))
+            g = f.create_group("evidence")  # quality.py: what the statuses were judged on
+            for name, v in result.evidence.items():
+                g.create_dataset(name, data=np.asarray(v, float))
             f.attrs["cameras"] = json.dumps(result.camera_names)
             f.attrs["fps"] = result.fps
             f.attrs["up"] = json.dumps([float(v) for v in up])

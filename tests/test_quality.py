@@ -1,0 +1,129 @@
+"""Per-part quality statuses: a wrong wing flagged on that wing alone, the rules' logic, and
+the flags carried into kinematics.csv and strokes.csv."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from flytrack.io import POSE_COLUMNS, load_recording, read_csv_columns
+from flytrack.kinematics import wing_angles, wing_quaternion
+from flytrack.model import FlyShape
+from flytrack.quality import EVIDENCE, PART_STATUS_COLUMNS, judge_poses, part_statuses
+
+from helpers import run_cli
+
+
+def _truth(rec_dir):
+    cols = read_csv_columns(rec_dir / "truth.csv", POSE_COLUMNS, what="truth")
+    return np.column_stack([cols[c] for c in POSE_COLUMNS[2:]])
+
+
+def _shape(rec_dir):
+    return FlyShape(**json.loads((rec_dir / "synth.json").read_text())["shape"])
+
+
+def test_a_wrong_wing_held_fixed_is_flagged_on_that_wing_alone(small_recording_master):
+    rec_dir = small_recording_master
+    rec = load_recording(rec_dir)
+    truth = _truth(rec_dir)[:12]
+    shape = _shape(rec_dir)
+    right = judge_poses(rec, range(12), truth, shape)
+    assert right["status"] == ["ok"] * 12
+    wrong = truth.copy()
+    a = wing_angles(truth[0, 7:11], "left_wing")
+    wrong[:, 7:11] = wing_quaternion(a[0] + np.deg2rad(70.0), a[1], a[2], "left_wing")
+    j = judge_poses(rec, range(12), wrong, shape)
+    # the real wing beats through the fixed one now and then: clearly wrong where > 40 deg off
+    t, w = wing_angles(truth[:, 7:11], "left_wing"), wing_angles(wrong[:, 7:11], "left_wing")
+    off = np.rad2deg(np.max(np.abs(t[:, :2] - w[:, :2]), axis=1)) > 40.0
+    assert off.sum() >= 6
+    assert all(s == "poor_fit" for s, o in zip(j["left_wing_status"], off, strict=True) if o)
+    assert j["right_wing_status"] == ["ok"] * 12
+    assert j["body_status"] == ["ok"] * 12
+    assert all(s == "poor_fit" for s, p in zip(j["status"], j["left_wing_status"],
+                                              strict=True) if p != "ok")
+
+
+def _evidence(n, **values):
+    ev = {k: np.full(n, np.nan) for k in EVIDENCE}
+    for k, v in values.items():
+        ev[k] = np.asarray(v, float)
+    return ev
+
+
+def test_missing_evidence_flags_nothing_and_unfitted_frames_keep_their_status():
+    out = part_statuses(_evidence(3), ["fitted", "predicted", "lost"])
+    assert out["status"] == ["ok", "predicted", "lost"]
+    assert out["left_wing_status"] == ["ok", "predicted", "lost"]
+
+
+def test_uncovered_appendage_flags_the_wing_that_explains_less():
+    ev = _evidence(1, uncovered=[0.6], left_wing_precision=[0.95],
+                   right_wing_precision=[0.85])
+    out = part_statuses(ev, ["fitted"])
+    assert out["right_wing_status"] == ["poor_fit"] and out["left_wing_status"] == ["ok"]
+    assert out["body_status"] == ["ok"]  # 0.6 is not above the body's bound
+    ev["uncovered"] = np.array([0.7])
+    assert part_statuses(ev, ["fitted"])["body_status"] == ["poor_fit"]
+
+
+def test_a_wing_turning_faster_than_a_wing_can_is_flagged():
+    ev = _evidence(2, left_wing_speed_deg_s=[3e5, 1e6])
+    out = part_statuses(ev, ["fitted", "fitted"])
+    assert out["left_wing_status"] == ["ok", "poor_fit"]
+    assert out["right_wing_status"] == ["ok", "ok"]
+
+
+@given(st.lists(st.tuples(st.floats(0, 1), st.floats(0, 1), st.floats(0, 1),
+                          st.floats(0, 1e6), st.floats(0, 10)), min_size=1, max_size=20))
+def test_a_frame_is_ok_exactly_when_every_part_is(rows):
+    a = np.array(rows, float)
+    ev = _evidence(len(a), left_wing_precision=a[:, 0], right_wing_precision=a[:, 1],
+                   uncovered=a[:, 2], right_wing_speed_deg_s=a[:, 3],
+                   left_wing_edges=a[:, 4] / 10)
+    out = part_statuses(ev, ["fitted"] * len(a))
+    for i, s in enumerate(out["status"]):
+        assert (s == "ok") == all(out[c][i] == "ok" for c in PART_STATUS_COLUMNS)
+        if out["left_wing_status"][i] == "poor_fit" and out["right_wing_status"][i] == \
+                "poor_fit":
+            assert out["body_status"][i] == "poor_fit"
+
+
+def _rows(path):
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_flagged_frames_are_marked_in_kinematics_and_strokes(tmp_path, capsys):
+    from flytrack.synth import make_trajectory
+
+    fps, n, flagged = 6000.0, 150, 60
+    traj = make_trajectory("voluntary", n / fps, np.random.default_rng(3))
+    t = np.arange(n) / fps
+    state = np.asarray(traj.poses(t))
+    out = tmp_path / "trk"
+    out.mkdir()
+    header = list(POSE_COLUMNS) + ["residual_px", "status", *PART_STATUS_COLUMNS]
+    with (out / "pose.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        for k in range(n):
+            bad = k == flagged
+            w.writerow([k, t[k], *state[k], 1.0, "poor_fit" if bad else "ok", "ok",
+                        "poor_fit" if bad else "ok", "ok"])
+    code, _, err = run_cli(["kinematics", str(out)], capsys)
+    assert code == 0, err
+    kin = _rows(out / "kinematics.csv")
+    assert [r["quality"] for r in kin] == ["left_wing" if i == flagged else "ok"
+                                           for i in range(n)]
+    strokes = _rows(out / "strokes.csv")
+    assert any(int(s["start_frame"]) <= flagged <= int(s["end_frame"]) for s in strokes)
+    for s in strokes:
+        inside = int(s["start_frame"]) <= flagged <= int(s["end_frame"])
+        assert int(s["flagged_frames"]) == (1 if inside and s["wing"] == "left" else 0), s
+    assert json.loads((out / "summary.json").read_text())["flagged_frames"] == 1
