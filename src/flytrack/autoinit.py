@@ -75,6 +75,8 @@ class AutoInitConfig:
     # 2-3: body hypotheses, and the body's shape fitted for each way the axis may point
     rolls: int = 12
     fit_shape: bool = True  # body shape and wings' size fitted (else the default, scaled)
+    # the given shape as it is, not scaled to the masks' length (finding a tracked fly again)
+    keep_scale: bool = False
     direction_evaluations: int = 60
     # the wings placed on each: a grid over stroke position (-max..max), deviation and
     # rotation about the span (``rotations`` equal steps over 0-180 deg), scored where the
@@ -648,7 +650,8 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
     search = _Search(cameras, targets, cfg, fcfg, register_cfg)
     shape = shape or FlyShape()
     centre, axis, length = body_axis(cameras, targets)
-    shape = shape.scaled(float(np.clip(length / shape.length, 0.4, 2.5)))
+    if not cfg.keep_scale:
+        shape = shape.scaled(float(np.clip(length / shape.length, 0.4, 2.5)))
     q0 = np.array([0.0, 0.0, 0.0, 1.0])
     frames = _body_frames(axis, cfg.rolls)
 

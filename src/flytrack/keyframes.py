@@ -199,28 +199,13 @@ def write_keyframes(path: str | Path, keyframes: dict[int, Keyframe], fps: float
     return path
 
 
-def _fit_cost(result, i: int) -> float:
-    """How badly frame i of a track fits its images (lower is better): frames without a
-    fit last, then the edge residual (px) inflated by the silhouettes' missing overlap."""
-    from .track import STATUSES
-
-    rank = STATUSES.index(result.status[i])
-    if rank >= 2:
-        return 1e6 * rank
-    iou = np.nanmean(result.iou[i]) if np.any(np.isfinite(result.iou[i])) else 0.0
-    r = result.residual_px[i]
-    return float((r if np.isfinite(r) else 1e3) / max(iou, 0.05))
-
-
 def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, prior=None,
                          config=None, shape=None, progress=None):
     """Track ``frames`` of ``rec`` with every keyframe as an anchor (module docstring).
 
     Returns one TrackResult over ``frames``; its ``keyframes`` lists the anchored frames.
     """
-    from dataclasses import replace as dc_replace
-
-    from .track import track_recording
+    from .track import frame_rank, merge_results, track_recording
 
     anchors = {k: kf.state for k, kf in keyframes.items() if k in frames}
     if not anchors:
@@ -232,29 +217,16 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
     rows = {int(k): (fwd, i) for i, k in enumerate(fwd.frames)}
     keys = sorted(anchors)
     lows = [frames.start] + [k + 1 for k in keys[:-1]]
-    notes = list(fwd.view_notes)
     for k, lo in zip(keys, lows, strict=True):
         if k - 1 < lo:
             continue
         back = track_recording(rec, frames=range(k, lo - 1, -1), prior=prior, config=config,
                                shape=shape, anchors={k: anchors[k]}, progress=progress)
-        notes += [n for n in back.view_notes if n not in notes]
         for i, f in enumerate(back.frames):
             f = int(f)
-            if f == k or f not in rows or _fit_cost(back, i) < _fit_cost(*rows[f]):
+            if f == k or f not in rows or frame_rank(back, i) < frame_rank(*rows[f]):
                 rows[f] = (back, i)
-    order = sorted(rows)
-    pick = [rows[f] for f in order]
-
-    def stack(name):
-        return np.asarray([getattr(r, name)[i] for r, i in pick])
-
-    return dc_replace(
-        fwd, frames=np.asarray(order, int), state=stack("state"),
-        covariance=stack("covariance"), residual_px=stack("residual_px"),
-        correspondences=stack("correspondences"), iou=stack("iou"),
-        status=[r.status[i] for r, i in pick], iterations=stack("iterations"),
-        used_prior=stack("used_prior"), view_notes=notes, keyframes=keys)
+    return merge_results(fwd, rows, keyframes=keys)
 
 
 def keyframes_shape(path: str | Path):

@@ -36,6 +36,7 @@ from .recover import (
     wing_hypotheses,
 )
 from .register import GROUP_INDEX, RegisterConfig, register, research
+from .repair import RepairConfig
 from .segment import SegmentConfig, make_segmenters
 from .shape_fit import fit_body_shape
 
@@ -61,6 +62,8 @@ class TrackConfig:
     init_sigma_wing_rad: float = 0.15
     # the per-part statuses' thresholds (quality.py)
     quality: QualityConfig = field(default_factory=QualityConfig)
+    # a lost fly searched for again and tracked from both sides (repair.py)
+    repair: RepairConfig = field(default_factory=RepairConfig)
     max_predicted: int = 10
     # threads decoding frames (0: read and segment in turn, in the tracker's thread), and
     # whether to segment in a child process where possible (pipeline.py)
@@ -107,6 +110,8 @@ class TrackResult:
     #: (quality.EVIDENCE -> (N,) arrays)
     part_status: dict = field(default_factory=dict)
     evidence: dict = field(default_factory=dict)
+    #: frames where the fly, lost, was found again from the masks (repair.py)
+    found_again: list = field(default_factory=list)
 
     @property
     def n(self) -> int:
@@ -279,12 +284,13 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                     prior: MotionDatabase | None = None, config: TrackConfig | None = None,
                     shape: FlyShape | None = None, initial: np.ndarray | None = None,
                     anchors: dict[int, np.ndarray] | None = None,
-                    progress=None) -> TrackResult:
+                    stop=None, progress=None) -> TrackResult:
     """Track a recording; ``initial`` (15,) overrides the init points when given.
 
     ``anchors`` (frame -> state): frames whose pose is given (a user's keyframes): the pose
     is kept as given, not fitted, and the filter goes on from it. ``frames`` may run
-    backwards (a range with a negative step).
+    backwards (a range with a negative step). ``stop(k, x, status)``, called after each
+    frame k with its state and status, ends the tracking there when it returns True.
 
     An exception while tracking (a corrupt frame) ends the tracking early: the frames done
     so far are returned with ``message`` saying why.
@@ -428,6 +434,11 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 view_notes.append({"camera": rec.camera_names[c], "frame": int(k), "why": why})
             timing["quality"] += time.perf_counter() - t3
             keep(k, x, P, rpx, nc, iou, st, upd.iterations, prior_used, ev)
+            if stop is not None:
+                judged = st if st != "fitted" else part_statuses(
+                    {n: np.array([v]) for n, v in ev.items()}, [st], cfg.quality)["status"][0]
+                if stop(k, x, judged):
+                    break
             t_wait = time.perf_counter()
     except RecordingError as exc:
         if not done:
@@ -440,7 +451,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             for c in ("status", *PART_STATUS_COLUMNS):
                 flags[c][i] = "ok"
     status = flags.pop("status")
-    return TrackResult(
+    result = TrackResult(
         frames=np.asarray(done, int), fps=rec.fps,
         state=np.asarray(states).reshape(-1, 15), covariance=np.asarray(covs).reshape(-1, 15, 15),
         residual_px=np.asarray(res, float), correspondences=np.asarray(ncorr).reshape(-1, n_cam),
@@ -449,3 +460,52 @@ def track_recording(rec: Recording, *, frames: range | None = None,
         camera_names=rec.camera_names, timing=timing, message=message, view_notes=view_notes,
         part_status=flags, evidence=ev,
     )
+    if (cfg.repair.enabled and not anchors and not message and result.n > 1
+            and getattr(frames, "step", 1) > 0):
+        from .repair import repair_track
+
+        result, found = repair_track(rec, result, prior=prior, config=cfg, progress=progress)
+        result.found_again = found
+    return result
+
+
+def frame_rank(result: TrackResult, i: int) -> tuple[int, float]:
+    """How badly frame i of a result fits its images, for choosing between two results of
+    the same frame (lower is better): parts flagged (a frame without a fit: 4), then the
+    edge residual (px) inflated by the silhouettes' missing overlap."""
+    st = result.status[i]
+    if st in ("predicted", "lost"):
+        return 4, np.inf
+    flagged = sum(result.part_status[c][i] != "ok" for c in PART_STATUS_COLUMNS
+                  if c in result.part_status) if result.part_status else int(st != "ok")
+    iou = result.iou[i]
+    m = float(np.mean(iou[np.isfinite(iou)])) if np.any(np.isfinite(iou)) else 0.0
+    r = result.residual_px[i]
+    return int(flagged), float((r if np.isfinite(r) else 1e3) / max(m, 0.05))
+
+
+def merge_results(base: TrackResult, rows: dict[int, tuple[TrackResult, int]],
+                  **changes) -> TrackResult:
+    """One result over the frames of ``rows`` (frame -> (result, row)), in frame order,
+    each frame's values from its chosen result; ``changes`` override fields of ``base``."""
+    order = sorted(rows)
+    pick = [rows[f] for f in order]
+
+    def stack(name):
+        return np.asarray([getattr(r, name)[i] for r, i in pick])
+
+    parts = {c: [r.part_status.get(c, r.status)[i] for r, i in pick]
+             for c in PART_STATUS_COLUMNS}
+    evidence = {n: np.array([r.evidence[n][i] if n in r.evidence else np.nan
+                             for r, i in pick]) for n in EVIDENCE}
+    notes = []
+    for r in {id(r): r for r, _ in pick}.values():
+        notes += [n for n in r.view_notes if n not in notes and n["frame"] in rows]
+    fields = dict(frames=np.asarray(order, int), state=stack("state"),
+                  covariance=stack("covariance"), residual_px=stack("residual_px"),
+                  correspondences=stack("correspondences"), iou=stack("iou"),
+                  status=[r.status[i] for r, i in pick], iterations=stack("iterations"),
+                  used_prior=stack("used_prior"), view_notes=notes, part_status=parts,
+                  evidence=evidence)
+    fields.update(changes)
+    return replace(base, **fields)

@@ -1,0 +1,201 @@
+"""Finding a lost fly again, and tracking the frames around it from both sides.
+
+Tracking is offline, so a failure need not be carried to the end of the recording. After
+the forward pass, each run of at least ``min_span`` flagged frames (quality.py) is searched
+for the fly from its masks alone (the automatic initialization, with the track's own shape)
+every ``search_every`` frames. One frame's masks do not decide the body's roll (a pose
+rolled over by 90 deg can explain the silhouettes as well), so a pose found is taken only
+when a second search ``pair_gap`` frames later finds a body within ``agree_deg`` of it and
+both are judged ``ok``, and when its body is within reach of the last ``ok`` frame before
+the run (the tracker's body-rate bound over the time between, plus ``reach_margin_deg``, at
+most ``max_reach_deg``): a body turned end for end fits the masks about as well, and a pair
+of searches agrees on it. From a pose taken, the fly is tracked forward (until it meets the
+earlier track again, agreeing, where that was ``ok``) and backward over the flagged run;
+each frame keeps the result whose fit is better (fewer flagged parts, then a better fit).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .errors import RecordingError
+from .model import body_turn_deg
+
+__all__ = ["RepairConfig", "repair_track"]
+
+
+@dataclass(frozen=True)
+class RepairConfig:
+    """Options of the search for a lost fly (see the module)."""
+
+    enabled: bool = True
+    min_span: int = 4
+    search_every: int = 12
+    pair_gap: int = 2
+    agree_deg: float = 20.0
+    reach_margin_deg: float = 20.0
+    max_reach_deg: float = 90.0
+    max_searches: int = 12  # per recording: each costs about a second
+    #: where the earlier track was ok, the new one ends once it agrees for this many frames
+    rejoin_frames: int = 3
+    rejoin_deg: float = 10.0
+    #: a forward pass from a pose found ends once this many frames in a row are flagged
+    lost_again: int = 8
+
+
+def _flagged_spans(result, min_span: int) -> list[tuple[int, int]]:
+    """(first, last) frame of each run of at least ``min_span`` frames not ``ok``."""
+    bad = np.array([s != "ok" for s in result.status], bool)
+    out, start = [], None
+    for i, b in enumerate(np.r_[bad, False]):
+        if b and start is None:
+            start = i
+        elif not b and start is not None:
+            if i - start >= min_span:
+                out.append((int(result.frames[start]), int(result.frames[i - 1])))
+            start = None
+    return out
+
+
+def _largest_turn(a: np.ndarray, b: np.ndarray) -> float:
+    from scipy.spatial.transform import Rotation
+
+    worst = body_turn_deg(a, b)
+    for sl in (slice(7, 11), slice(11, 15)):
+        d = (Rotation.from_quat(a[sl]).inv() * Rotation.from_quat(b[sl])).magnitude()
+        worst = max(worst, float(np.rad2deg(d)))
+    return worst
+
+
+def _search(rec, frames, shape, cfg, track_cfg):
+    """The fly found from the masks at each of ``frames``: frame -> state or None."""
+    from .autoinit import AutoInitConfig, auto_initialize
+    from .init import registration_model
+    from .pipeline import segmented_frames
+    from .quality import frame_evidence, part_statuses
+    from .recover import part_masks
+    from .register import register
+    from .segment import make_segmenters
+
+    model = registration_model(shape)
+    acfg = AutoInitConfig(fit_shape=False, keep_scale=True, min_iou=0.0, max_residual_px=1e3,
+                          max_residual_bl=1.0, min_wing_precision=0.0)
+    segs = make_segmenters(rec, track_cfg.segment)
+    rc = track_cfg.register
+    out = {}
+    for k, targets in segmented_frames(rec, frames, segs, rc, read_workers=0):
+        try:
+            found = auto_initialize(rec.cameras, targets, shape, cfg=acfg,
+                                    filter_cfg=track_cfg.filter, register_cfg=rc)
+        except RecordingError:
+            out[k] = None
+            continue
+        x = found.state
+        masks = part_masks(model, x, rec.cameras, targets)
+        corr = register(model, x, rec.cameras, targets, rc)
+        ev = frame_evidence(x, None, 1.0 / rec.fps, targets, masks, corr,
+                            rc.max_points_per_group)
+        ok = part_statuses({n: np.array([v]) for n, v in ev.items()}, ["fitted"],
+                           track_cfg.quality)["status"][0] == "ok"
+        out[k] = x if ok else None
+    return out
+
+
+def repair_track(rec, result, *, prior=None, config=None, progress=None):
+    """The result with its flagged runs searched and tracked again (see the module).
+
+    Returns the repaired result and the frames where the fly was found again.
+    """
+    from .track import TrackConfig, frame_rank, merge_results, track_recording
+
+    tcfg = config or TrackConfig()
+    cfg = tcfg.repair
+    if not cfg.enabled or result.n == 0:
+        return result, []
+    # the passes of the repair do not repair themselves
+    inner = replace(tcfg, repair=replace(cfg, enabled=False))
+    last = int(result.frames[-1])
+    rate = tcfg.max_body_rate_deg_s or 3.0e4  # deg/s: how fast a fly's body can turn
+    found_at: list[int] = []
+    tried: set[int] = set()
+    searches = 0
+    handled: set[tuple[int, int]] = set()
+    while searches < cfg.max_searches:
+        spans = [s for s in _flagged_spans(result, cfg.min_span) if s not in handled]
+        if not spans:
+            break
+        s, e = spans[0]
+        handled.add((s, e))
+        before = [i for i, f in enumerate(result.frames) if f < s and result.status[i] == "ok"]
+        last_ok = (int(result.frames[before[-1]]), result.state[before[-1]]) if before else None
+        anchor = None
+        for a in range(s, e + 1, cfg.search_every):
+            b = a + cfg.pair_gap
+            if b > last or searches >= cfg.max_searches:
+                break
+            # not again where a search was made, nor right after a pose found
+            if a in tried or any(0 <= a - f < cfg.search_every for f in found_at):
+                continue
+            tried.add(a)
+            searches += 2
+            got = _search(rec, [a, b], result.shape, cfg, inner)
+            xa, xb = got.get(a), got.get(b)
+            if xa is None or xb is None or body_turn_deg(xa, xb) > cfg.agree_deg:
+                continue
+            if last_ok is not None and body_turn_deg(last_ok[1], xa) > min(
+                    rate * (a - last_ok[0]) / rec.fps + cfg.reach_margin_deg,
+                    cfg.max_reach_deg):
+                continue
+            anchor = (a, xa)
+            break
+        if anchor is None:
+            continue
+        a, xa = anchor
+        found_at.append(a)
+        rows = {int(f): (result, i) for i, f in enumerate(result.frames)}
+        old = {int(f): i for i, f in enumerate(result.frames)}
+        runs = {"agree": 0, "flagged": 0}
+
+        def rejoined(k, x, status, old=old, runs=runs, before=result):
+            # lost again: the next search takes it from here
+            runs["flagged"] = runs["flagged"] + 1 if status != "ok" else 0
+            if runs["flagged"] >= cfg.lost_again:
+                return True
+            i = old.get(int(k))
+            if i is None or before.status[i] != "ok":
+                runs["agree"] = 0
+                return False
+            close = _largest_turn(x, before.state[i]) <= cfg.rejoin_deg
+            runs["agree"] = runs["agree"] + 1 if close else 0
+            return runs["agree"] >= cfg.rejoin_frames
+
+        fwd = track_recording(rec, frames=range(a, last + 1), prior=prior, config=inner,
+                              shape=result.shape, initial=xa, stop=rejoined,
+                              progress=progress)
+        back = track_recording(rec, frames=range(a, s - 1, -1), prior=prior,
+                               config=inner, shape=result.shape, initial=xa,
+                               progress=progress)
+        # each pass as a whole, where it has fewer flagged parts than the track it would
+        # replace: frame by frame, the best-looking of two would often be a wrong frame
+        # that happens to look right
+        changed = False
+        passes = [fwd]
+        if last_ok is None or (back.n and int(back.frames[-1]) == s and body_turn_deg(
+                back.state[-1], last_ok[1]) <= cfg.agree_deg + rate * (s - last_ok[0])
+                / rec.fps):
+            passes.append(back)
+        for part in passes:
+            new = sum(frame_rank(part, i)[0] for i in range(part.n))
+            now = sum(frame_rank(*rows[int(f)])[0] if int(f) in rows else 4
+                      for f in part.frames)
+            if new < now:
+                changed = True
+                for i, f in enumerate(part.frames):
+                    rows[int(f)] = (part, i)
+        if changed:
+            result = merge_results(result, rows)
+        else:
+            found_at.pop()
+    return result, found_at
