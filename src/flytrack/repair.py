@@ -3,15 +3,19 @@
 Tracking is offline, so a failure need not be carried to the end of the recording. After
 the forward pass, each run of at least ``min_span`` flagged frames (quality.py) is searched
 for the fly from its masks alone (the automatic initialization, with the track's own shape)
-every ``search_every`` frames. One frame's masks do not decide the body's roll (a pose
-rolled over by 90 deg can explain the silhouettes as well), so a pose found is taken only
-when a second search ``pair_gap`` frames later finds a body within ``agree_deg`` of it and
-both are judged ``ok``, and when its body is within reach of the last ``ok`` frame before
-the run (the tracker's body-rate bound over the time between, plus ``reach_margin_deg``, at
-most ``max_reach_deg``): a body turned end for end fits the masks about as well, and a pair
-of searches agrees on it. From a pose taken, the fly is tracked forward (until it meets the
-earlier track again, agreeing, where that was ``ok``) and backward over the flagged run;
-each frame keeps the result whose fit is better (fewer flagged parts, then a better fit).
+every ``search_every`` frames. One frame's masks do not decide the body: a pose rolled over
+by 90 deg, or turned end for end, can explain the silhouettes about as well. So a pose
+found is taken only when it is judged ``ok``, when another search ``pair_gap`` frames later
+(or, when those two disagree, a third) finds a body within ``agree_deg`` of it, and when it
+is within reach of the last ``ok`` frame before the run: the tracker's body-rate bound over
+the time between, plus ``reach_margin_deg``, at most ``max_reach_deg``.
+
+From a pose taken, the fly is tracked forward (until it meets the earlier track again,
+agreeing, where that was ``ok``, or is lost again) and backward over the flagged run. Each
+pass replaces the frames it covers when it has fewer flagged parts than they have (frame
+by frame, the better-looking of two would often be a wrong frame that happens to look
+right); the backward one only when it arrives at the body of the last ``ok`` frame before
+the run, where there is one.
 """
 
 from __future__ import annotations
@@ -57,6 +61,13 @@ def _flagged_spans(result, min_span: int) -> list[tuple[int, int]]:
                 out.append((int(result.frames[start]), int(result.frames[i - 1])))
             start = None
     return out
+
+
+def _agreeing(found: dict, agree_deg: float) -> bool:
+    """Whether two of the searches found bodies within ``agree_deg`` of each other."""
+    xs = [x for x in found.values() if x is not None]
+    return any(body_turn_deg(xs[i], xs[j]) <= agree_deg for i in range(len(xs))
+               for j in range(i + 1, len(xs)))
 
 
 def _largest_turn(a: np.ndarray, b: np.ndarray) -> float:
@@ -141,15 +152,25 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
             tried.add(a)
             searches += 2
             got = _search(rec, [a, b], result.shape, cfg, inner)
-            xa, xb = got.get(a), got.get(b)
-            if xa is None or xb is None or body_turn_deg(xa, xb) > cfg.agree_deg:
+
+            def reachable(k, x, last_ok=last_ok):
+                return x is not None and (last_ok is None or body_turn_deg(last_ok[1], x) <= min(
+                    rate * (k - last_ok[0]) / rec.fps + cfg.reach_margin_deg,
+                    cfg.max_reach_deg))
+
+            if not any(reachable(k, x) for k, x in got.items()):
                 continue
-            if last_ok is not None and body_turn_deg(last_ok[1], xa) > min(
-                    rate * (a - last_ok[0]) / rec.fps + cfg.reach_margin_deg,
-                    cfg.max_reach_deg):
-                continue
-            anchor = (a, xa)
-            break
+            if not _agreeing(got, cfg.agree_deg) and b + cfg.pair_gap <= last:
+                # one of the two in reach, the other not found or turned (a body end for
+                # end, often): a third search decides
+                searches += 1
+                got.update(_search(rec, [b + cfg.pair_gap], result.shape, cfg, inner))
+            pick = [(k, x) for k, x in sorted(got.items()) if reachable(k, x)
+                    and any(j != k and y is not None and body_turn_deg(x, y) <= cfg.agree_deg
+                            for j, y in got.items())]
+            if pick:
+                anchor = pick[0]
+                break
         if anchor is None:
             continue
         a, xa = anchor

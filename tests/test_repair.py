@@ -1,0 +1,68 @@
+"""Finding a lost fly again from the masks and tracking from there (repair.py)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from flytrack.io import load_recording
+from flytrack.kinematics import wing_angles, wing_quaternion
+from flytrack.prior import read_pose_csv
+from flytrack.quality import PART_STATUS_COLUMNS
+from flytrack.repair import RepairConfig, repair_track
+from flytrack.synth import SynthConfig, synthesize
+from flytrack.track import TrackConfig, track_recording
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    out = tmp_path_factory.mktemp("repair") / "rec"
+    synthesize(out, SynthConfig(fly="model", frames=30, size=256, fly_px=80.0, seed=32,
+                                masks=False))
+    return out
+
+
+def _wing_errors(state, truth):
+    """Per frame, the largest stroke or deviation error of either wing (deg)."""
+    out = []
+    for sl, side in ((slice(7, 11), "left_wing"), (slice(11, 15), "right_wing")):
+        d = wing_angles(state[:, sl], side)[:, :2] - wing_angles(truth[:, sl], side)[:, :2]
+        out.append(np.rad2deg(np.abs(d)).max(axis=1))
+    return np.max(out, axis=0)
+
+
+def test_a_lost_run_is_found_again_and_tracked_from_both_sides(flight):
+    rec = load_recording(flight)
+    truth = read_pose_csv(flight / "truth.csv")
+    off = TrackConfig(repair=RepairConfig(enabled=False))
+    good = track_recording(rec, frames=range(0, 20), config=off)
+    assert _wing_errors(good.state, truth[good.frames]).max() < 15
+    # the same track, lost from frame 8 on: the left wing turned away and flagged
+    lost = replace(good, state=good.state.copy(), status=list(good.status),
+                   part_status={c: list(v) for c, v in good.part_status.items()})
+    a = wing_angles(lost.state[8:, 7:11], "left_wing")
+    a[:, 0] -= np.sign(a[:, 0]) * np.deg2rad(70.0)  # 70 deg away in stroke
+    lost.state[8:, 7:11] = wing_quaternion(a[:, 0], a[:, 1], a[:, 2], "left_wing")
+    for i in range(8, lost.n):
+        lost.status[i] = "poor_fit"
+        lost.part_status["left_wing_status"][i] = "poor_fit"
+    assert _wing_errors(lost.state[8:], truth[lost.frames[8:]]).min() > 60
+    fixed, found = repair_track(rec, lost, config=TrackConfig())
+    assert found and 8 <= found[0] < 20
+    err = _wing_errors(fixed.state, truth[fixed.frames])
+    assert err[found[0]:].max() < 15, err.round(1)
+    assert err[:8].max() < 15  # the frames before the loss are kept
+    # a frame from a repair pass is ok by its own evidence, the frame's status by its parts
+    for i in range(fixed.n):
+        parts = [fixed.part_status[c][i] for c in PART_STATUS_COLUMNS]
+        assert (fixed.status[i] == "ok") == all(p == "ok" for p in parts)
+    assert sum(s == "ok" for s in fixed.status) > sum(s == "ok" for s in lost.status)
+
+
+def test_nothing_to_repair_costs_nothing(flight):
+    rec = load_recording(flight)
+    res = track_recording(rec, frames=range(0, 10))
+    assert res.found_again == []
+    assert all(s == "ok" for s in res.status)
