@@ -6,9 +6,10 @@ for the fly from its masks alone (the automatic initialization, with the track's
 every ``search_every`` frames. One frame's masks do not decide the body: a pose rolled over
 by 90 deg, or turned end for end, can explain the silhouettes about as well. So a pose
 found is taken only when it is judged ``ok``, when another search ``pair_gap`` frames later
-(or, when those two disagree, a third) finds a body within ``agree_deg`` of it, and when it
-is within reach of the last ``ok`` frame before the run: the tracker's body-rate bound over
-the time between, plus ``reach_margin_deg``, at most ``max_reach_deg``.
+finds a body within ``agree_deg`` of it, and when it is within reach of the last ``ok``
+frame before the run: the tracker's body-rate bound over the time between, plus
+``reach_margin_deg``, at most ``max_reach_deg``. (A third search where the two disagree
+was tried: it took wrong poses more often than it found right ones, README.)
 
 From a pose taken, the fly is tracked forward (until it meets the earlier track again,
 agreeing, where that was ``ok``, or is lost again) and backward over the flagged run. Each
@@ -61,13 +62,6 @@ def _flagged_spans(result, min_span: int) -> list[tuple[int, int]]:
                 out.append((int(result.frames[start]), int(result.frames[i - 1])))
             start = None
     return out
-
-
-def _agreeing(found: dict, agree_deg: float) -> bool:
-    """Whether two of the searches found bodies within ``agree_deg`` of each other."""
-    xs = [x for x in found.values() if x is not None]
-    return any(body_turn_deg(xs[i], xs[j]) <= agree_deg for i in range(len(xs))
-               for j in range(i + 1, len(xs)))
 
 
 def _largest_turn(a: np.ndarray, b: np.ndarray) -> float:
@@ -153,24 +147,15 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
             searches += 2
             got = _search(rec, [a, b], result.shape, cfg, inner)
 
-            def reachable(k, x, last_ok=last_ok):
-                return x is not None and (last_ok is None or body_turn_deg(last_ok[1], x) <= min(
-                    rate * (k - last_ok[0]) / rec.fps + cfg.reach_margin_deg,
-                    cfg.max_reach_deg))
-
-            if not any(reachable(k, x) for k, x in got.items()):
+            xa, xb = got.get(a), got.get(b)
+            if xa is None or xb is None or body_turn_deg(xa, xb) > cfg.agree_deg:
                 continue
-            if not _agreeing(got, cfg.agree_deg) and b + cfg.pair_gap <= last:
-                # one of the two in reach, the other not found or turned (a body end for
-                # end, often): a third search decides
-                searches += 1
-                got.update(_search(rec, [b + cfg.pair_gap], result.shape, cfg, inner))
-            pick = [(k, x) for k, x in sorted(got.items()) if reachable(k, x)
-                    and any(j != k and y is not None and body_turn_deg(x, y) <= cfg.agree_deg
-                            for j, y in got.items())]
-            if pick:
-                anchor = pick[0]
-                break
+            if last_ok is not None and body_turn_deg(last_ok[1], xa) > min(
+                    rate * (a - last_ok[0]) / rec.fps + cfg.reach_margin_deg,
+                    cfg.max_reach_deg):
+                continue
+            anchor = (a, xa)
+            break
         if anchor is None:
             continue
         a, xa = anchor
