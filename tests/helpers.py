@@ -70,3 +70,13 @@ def recording_in_format(rec_dir, name: str, write, suffix: str):
         text = text.replace(f'frames = "{cam}/*.png"', f'frames = "{cam}{suffix}"')
     (rec_dir / name).write_text(text)
     return rec_dir / name
+
+
+def model_fly_recording(tmp_path_factory, name: str, **kw):
+    """A synthetic recording of the tracker's own model fly (no truth masks), made in a
+    fresh temporary folder: for tests of the tracker's mechanics, not of its accuracy."""
+    from flytrack.synth import SynthConfig, synthesize
+
+    out = tmp_path_factory.mktemp(name) / "rec"
+    synthesize(out, SynthConfig(fly="model", masks=False, **kw))
+    return out

@@ -12,16 +12,15 @@ from flytrack.kinematics import wing_angles, wing_quaternion
 from flytrack.prior import read_pose_csv
 from flytrack.quality import PART_STATUS_COLUMNS
 from flytrack.repair import RepairConfig, repair_track
-from flytrack.synth import SynthConfig, synthesize
 from flytrack.track import TrackConfig, track_recording
+
+from helpers import model_fly_recording
 
 
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
-    out = tmp_path_factory.mktemp("repair") / "rec"
-    synthesize(out, SynthConfig(fly="model", frames=30, size=256, fly_px=80.0, seed=32,
-                                masks=False))
-    return out
+    return model_fly_recording(tmp_path_factory, "repair", frames=30, size=256, fly_px=80.0,
+                               seed=32)
 
 
 def _wing_errors(state, truth):

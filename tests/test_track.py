@@ -23,6 +23,8 @@ from flytrack.register import frame_targets, register, residuals
 from flytrack.synth import SynthConfig, make_trajectory, synthesize
 from flytrack.track import TrackConfig, track_recording
 
+from helpers import model_fly_recording
+
 MODEL = FlyModel()
 
 
@@ -37,10 +39,8 @@ def clean_recording(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def flight_recording(tmp_path_factory):
-    out = tmp_path_factory.mktemp("flight") / "rec"
-    synthesize(out, SynthConfig(fly="model", frames=48, size=320, fly_px=80.0, seed=32,
-                                masks=False))
-    return out
+    return model_fly_recording(tmp_path_factory, "flight", frames=48, size=320, fly_px=80.0,
+                               seed=32)
 
 
 def _targets(rec, k):
