@@ -133,8 +133,32 @@ def test_slider_and_keys_change_frame_and_marker(page):
     assert page.text_content("#frame") == "16"
     page.keyboard.press("ArrowLeft")
     assert page.text_content("#frame") == "15"
-    assert page.text_content("#status") in ("ok", "poor_fit")
+    assert page.text_content("#status").split(":")[0] in ("ok", "poor_fit")
+
     page.wait_for_function("document.getElementById('view2').naturalWidth > 0")
+    assert page.errors == []
+
+
+def test_a_flagged_frame_says_which_parts(page, server):
+    _, session, _ = server
+    kin = session.out / "kinematics.csv"
+    lines = kin.read_text().splitlines()
+    assert lines[0].endswith(",quality")
+    row = lines[4].split(",")  # frame 3
+    row[-1] = "body+left_wing"
+    lines[4] = ",".join(row)
+    row = lines[5].split(",")  # frame 4
+    row[-1] = "ok"
+    lines[5] = ",".join(row)
+    kin.write_text("\n".join(lines) + "\n")
+    session.load(session.out)
+    page.reload()
+    page.evaluate("window.review.ready")
+    page.evaluate("window.review.setFrame(3)")
+    assert page.evaluate("window.review.track().quality[3]") == "body+left_wing"
+    assert page.text_content("#status").endswith(": body+left_wing")
+    page.evaluate("window.review.setFrame(4)")
+    assert ":" not in page.text_content("#status")
     assert page.errors == []
 
 

@@ -71,13 +71,19 @@ class ReviewSession:
         poses = track["poses"]
         kin_path = out / "kinematics.csv"
         kin = {}
+        quality = {}
         if kin_path.exists():
-            cols = read_csv_columns(kin_path, ("frame", *_PLOTS), what="kinematics")
+            cols = read_csv_columns(kin_path, ("frame", *_PLOTS), what="kinematics",
+                                    optional_text=("quality",))
             index = {int(f): i for i, f in enumerate(cols["frame"])}
             rows = [index.get(int(f)) for f in poses.frames]
             for c in _PLOTS:
                 kin[c] = [None if i is None or not np.isfinite(cols[c][i]) else
                           round(float(cols[c][i]), 3) for i in rows]
+            if "quality" in cols:
+                quality = {int(f): cols["quality"][i] for f, i in zip(poses.frames, rows,
+                                                                       strict=True)
+                           if i is not None}
         with self.lock:
             self.out = out
             self.poses = poses
@@ -87,6 +93,7 @@ class ReviewSession:
             self.residual = track["residual"]
             self.meta = track["meta"]
             self.kin = kin
+            self.quality = quality  # frame -> ok, the flagged parts, predicted or lost
             self.model = FlyModel(poses.shape)
             self.pending: dict[int, Keyframe] = {}
             self.keyframes = self._read_keyframes()
@@ -125,6 +132,7 @@ class ReviewSession:
                             for c in self.rec.cameras],
                 "frames": frames,
                 "status": [self.status.get(f, "lost") for f in frames],
+                "quality": [self.quality.get(f, "") for f in frames],
                 "residual": [None if not np.isfinite(self.residual.get(f, np.nan))
                              else round(float(self.residual[f]), 3) for f in frames],
                 "kinematics": self.kin, "keyframes": sorted(self.keyframes),

@@ -102,7 +102,9 @@ function setFrame(k, keep) {
   $("slider").value = idx;
   $("frame").textContent = f;
   $("time").textContent = (1000 * f / track.fps).toFixed(2) + " ms";
-  $("status").textContent = track.status[idx];
+  const q = track.quality[idx];
+  $("status").textContent = track.status[idx] +
+    (q && !["ok", "predicted", "lost", track.status[idx]].includes(q) ? ": " + q : "");
   const r = track.residual[idx];
   $("residual").textContent = r === null ? "-" : r.toFixed(2);
   $("kfmark").textContent = track.pending.includes(f) ? "correction not saved" :
@@ -250,4 +252,4 @@ $("save").addEventListener("click", save);
 $("discard").addEventListener("click", discard);
 $("retrack").addEventListener("click", retrack);
 document.addEventListener("keydown", key);
-window.review = {frame: () => frame(), setFrame, ready: load()};
+window.review = {frame: () => frame(), setFrame, track: () => track, ready: load()};
