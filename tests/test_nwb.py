@@ -44,8 +44,12 @@ def test_export_passes_nwbinspector_and_reads_back(tracked, tmp_path, capsys):
     assert [m for m in inspect_nwbfile(nwbfile_path=str(tmp_path / "plain.nwb"))
             if m.importance.value >= Importance.CRITICAL.value] == []
     poses = read_track(track)
-    status = np.genfromtxt(track / "pose.csv", delimiter=",", names=True, dtype=None,
-                           encoding="utf-8")["status"]
+    table_csv = np.genfromtxt(track / "pose.csv", delimiter=",", names=True, dtype=None,
+                              encoding="utf-8")
+    status = table_csv["status"]
+    part_of = {"head": "body_status", "tail": "body_status", "left_hinge": "left_wing_status",
+               "left_tip": "left_wing_status", "right_hinge": "right_wing_status",
+               "right_tip": "right_wing_status"}
     kin = read_kinematics(track / "kinematics.csv")
     lm = FlyModel(poses.shape).landmarks(poses.state)
     with NWBHDF5IO(str(path), "r") as io:
@@ -59,7 +63,9 @@ def test_export_passes_nwbinspector_and_reads_back(tracked, tmp_path, capsys):
             assert s.unit == "meters" and s.rate == 6000.0
             assert np.allclose(s.data[:] * 1e3, lm[name], atol=1e-9)
             conf = s.confidence[:]
-            assert np.all(conf[status == "ok"] == 1.0) and np.all(conf[status != "ok"] < 1.0)
+            part = table_csv[part_of[name]]  # the landmark's part's status
+            assert np.all(conf[part == "ok"] == 1.0) and np.all(conf[part != "ok"] < 1.0)
+            assert np.all(conf[status == "ok"] == 1.0)
         assert np.allclose(b["Position"]["body_position"].data[:] * 1e3, poses.state[:, :3])
         assert np.allclose(b["body_orientation"].data[:], poses.state[:, 3:7])
         assert np.allclose(b["left_stroke_position"].data[:], np.deg2rad(kin["left_stroke_deg"]),
@@ -67,6 +73,8 @@ def test_export_passes_nwbinspector_and_reads_back(tracked, tmp_path, capsys):
         assert b["right_angle_of_attack"].unit == "radians"
         table = b["frame_status"].to_dataframe()
         assert list(table["status"]) == list(status)
+        for c in ("body_status", "left_wing_status", "right_wing_status"):
+            assert list(table[c]) == list(table_csv[c])
         assert list(table["frame"]) == list(poses.frames)
         cams = [c for c in pose.pose_estimations.values()]
         assert len(cams) == 3

@@ -202,16 +202,23 @@ def track_meta(out: str | Path) -> dict:
 
 def read_track_files(out: str | Path) -> dict:
     """A track folder's poses (:func:`read_track`), every frame's status and residual (by
-    frame number) and :func:`track_meta`; an error naming the folder when it holds no track."""
+    frame number), the per-part statuses where pose.csv has them (``part_status``: column
+    -> frame -> status) and :func:`track_meta`; an error naming the folder when it holds no
+    track."""
+    from .quality import PART_STATUS_COLUMNS
+
     out = Path(out)
     pose = out / "pose.csv"
     if not pose.exists():
         raise RecordingError(f"{out}: no track here (expected pose.csv from flytrack track)")
     cols = read_csv_columns(pose, ("frame", "residual_px"), what="pose file",
-                            optional_text=("status",))
+                            optional_text=("status", *PART_STATUS_COLUMNS))
     frames = cols["frame"].astype(int).tolist()
+    status = cols.get("status", ["ok"] * len(frames))
     return {"poses": read_track(out),
-            "status": dict(zip(frames, cols.get("status", ["ok"] * len(frames)), strict=True)),
+            "status": dict(zip(frames, status, strict=True)),
+            "part_status": {c: dict(zip(frames, cols.get(c, status), strict=True))
+                            for c in PART_STATUS_COLUMNS},
             "residual": dict(zip(frames, cols["residual_px"].tolist(), strict=True)),
             "meta": track_meta(out)}
 

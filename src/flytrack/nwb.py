@@ -33,6 +33,7 @@ from . import __version__
 from .errors import InputError, OutputExistsError
 from .kinematics import KINEMATICS_COLUMNS
 from .model import LANDMARKS, FlyModel
+from .quality import PART_STATUS_COLUMNS
 
 __all__ = ["STATUS_CONFIDENCE", "export_nwb"]
 
@@ -44,6 +45,10 @@ ANGLES = {
     "left_angle_of_attack": "left_aoa_deg", "right_stroke_position": "right_stroke_deg",
     "right_stroke_deviation": "right_deviation_deg", "right_angle_of_attack": "right_aoa_deg",
 }
+#: the part whose status is a landmark's confidence
+_PART_OF = {"head": "body_status", "tail": "body_status", "left_hinge": "left_wing_status",
+            "left_tip": "left_wing_status", "right_hinge": "right_wing_status",
+            "right_tip": "right_wing_status"}
 _SKELETON_EDGES = [[0, 1], [2, 3], [4, 5]]  # body axis, left wing span, right wing span
 
 
@@ -131,7 +136,9 @@ def export_nwb(track_dir: str | Path, nwb_path: str | Path, *, recording: str | 
     frames, fps = poses.frames, float(poses.fps)
     start = float(frames[0] / fps)
     status = [t["status"].get(int(f), "lost") for f in frames]
-    conf = np.array([STATUS_CONFIDENCE.get(s, 0.0) for s in status])
+    # each landmark's confidence from the status of its part (body: head and tail)
+    conf = {n: np.array([STATUS_CONFIDENCE.get(t["part_status"][_PART_OF[n]].get(
+        int(f), "lost"), 0.0) for f in frames]) for n in LANDMARKS}
     state = poses.state
     model = FlyModel(poses.shape)
     lm = model.landmarks(state)  # name -> (N, 3) mm
@@ -161,12 +168,12 @@ def export_nwb(track_dir: str | Path, nwb_path: str | Path, *, recording: str | 
     behavior = nwb.create_processing_module(
         name="behavior", description="3D body and wing motion tracked by flytrack")
     behavior.add(Skeletons(skeletons=[skeleton]))
-    conf_def = ("the tracker's status of the frame: " + ", ".join(
-        f"{k} {v:g}" for k, v in STATUS_CONFIDENCE.items()))
+    conf_def = ("the tracker's status of the landmark's part (body, left wing, right wing) "
+                "in the frame: " + ", ".join(f"{k} {v:g}" for k, v in STATUS_CONFIDENCE.items()))
     series3d = [PoseEstimationSeries(
         name=n, description=f"the {n.replace('_', ' ')} of the fitted model", data=lm[n] * 1e-3,
         unit="meters", reference_frame=world, rate=fps, starting_time=start,
-        confidence=conf, confidence_definition=conf_def) for n in LANDMARKS]
+        confidence=conf[n], confidence_definition=conf_def) for n in LANDMARKS]
     per_camera = []
     for cam, src in zip(rec.cameras, rec.frames, strict=True):
         dist = np.array(cam.dist if cam.dist else [0.0, 0.0, 0.0, 0.0, 0.0])
@@ -180,7 +187,7 @@ def export_nwb(track_dir: str | Path, nwb_path: str | Path, *, recording: str | 
             name=n, description=f"projection of the {n.replace('_', ' ')} in {cam.name}",
             data=cam.project(lm[n]), unit="pixels",
             reference_frame="(0, 0) is the centre of the top-left pixel, u right, v down",
-            rate=fps, starting_time=start, confidence=conf, confidence_definition=conf_def)
+            rate=fps, starting_time=start, confidence=conf[n], confidence_definition=conf_def)
             for n in LANDMARKS]
         per_camera.append(PoseEstimation(
             name=f"{cam.name}_projections", pose_estimation_series=series2d,
@@ -219,6 +226,10 @@ def export_nwb(track_dir: str | Path, nwb_path: str | Path, *, recording: str | 
         columns=[VectorData(name="frame", description="frame number", data=frames),
                  VectorData(name="status", description="ok, poor_fit, predicted or lost",
                             data=status),
+                 *[VectorData(name=c, description=f"the {c[:-7].replace('_', ' ')}'s "
+                              "status: ok, poor_fit, predicted or lost",
+                              data=[t["part_status"][c].get(int(f), "lost") for f in frames])
+                   for c in PART_STATUS_COLUMNS],
                  VectorData(name="residual_px", description="r.m.s. edge residual, pixels",
                             data=np.array([t["residual"].get(int(f), np.nan)
                                            for f in frames]))]))
