@@ -54,18 +54,10 @@ def read_track(out: str | Path, *, fps: float | None = None, up=None) -> TrackPo
         raise RecordingError(f"{pose}: no such file; expected the pose.csv of a track")
     cols = read_csv_columns(pose, POSE_COLUMNS, what="pose file", optional_text=("status",))
     status = cols.get("status")
-    h5 = pose.parent / "track.h5"
-    shape = FlyShape()
-    h5_fps, h5_up = None, None
-    if h5.exists():
-        import h5py
-
-        with h5py.File(h5, "r") as f:
-            h5_fps = float(f.attrs["fps"]) if "fps" in f.attrs else None
-            if "up" in f.attrs:
-                h5_up = tuple(float(v) for v in json.loads(f.attrs["up"]))
-            if "shape" in f.attrs:
-                shape = FlyShape(**json.loads(f.attrs["shape"]))
+    meta = track_meta(pose.parent)
+    shape = FlyShape(**meta["shape"]) if "shape" in meta else FlyShape()
+    h5_fps = meta.get("fps")
+    h5_up = tuple(float(v) for v in meta["up"]) if "up" in meta else None
     frames = cols["frame"]
     if len(frames) == 0:
         raise RecordingError(f"{pose}: no rows; expected one row per tracked frame")
@@ -184,7 +176,8 @@ def _flagged_in(quality: list[str], frames, stroke: dict) -> int:
 
 def track_meta(out: str | Path) -> dict:
     """The attributes of a track's ``track.h5`` (JSON ones decoded): options, inputs_sha256,
-    cameras, view_notes, message, flytrack_version; empty without a track.h5."""
+    cameras, view_notes, keyframes, up, shape, fps, message, flytrack_version; empty
+    without a track.h5."""
     h5 = Path(out) / "track.h5"
     if not h5.exists():
         return {}
@@ -192,9 +185,12 @@ def track_meta(out: str | Path) -> dict:
 
     meta: dict = {}
     with h5py.File(h5, "r") as f:
-        for k in ("options", "inputs_sha256", "cameras", "view_notes", "keyframes"):
+        for k in ("options", "inputs_sha256", "cameras", "view_notes", "keyframes", "up",
+                  "shape"):
             if k in f.attrs:
                 meta[k] = json.loads(f.attrs[k])
+        if "fps" in f.attrs:
+            meta["fps"] = float(f.attrs["fps"])
         for k in ("message", "flytrack_version"):
             meta[k] = str(f.attrs.get(k, ""))
     return meta

@@ -259,13 +259,13 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
     kfs = None
     if keyframes is not None:
         from .errors import RecordingError
-        from .keyframes import keyframes_shape, read_keyframes
+        from .keyframes import keyframe_work, keyframes_shape, read_keyframes
 
         kfs = read_keyframes(keyframes, n_frames=rec.n_frames, first_frame=rec.first_frame)
         if not kfs:
             raise RecordingError(f"{keyframes}: no keyframes in the file")
     # frames done: forward, then backward from each keyframe to the one before it
-    total = len(frames) if kfs is None else _keyframe_work(frames, kfs)
+    total = len(frames) if kfs is None else keyframe_work(frames, kfs)
     t0 = time.perf_counter()
     with tqdm(total=total, unit="frame", desc="track", disable=None, leave=False) as bar:
         done = [0]
@@ -297,13 +297,6 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
 
     _echo_warnings(view_notes_lines(result.view_notes))
     return result, paths, seconds
-
-
-def _keyframe_work(frames: range, kfs) -> int:
-    """Frames a keyframed track processes: the forward pass and the backward ones."""
-    keys = sorted(k for k in kfs if k in frames)
-    lows = [frames.start] + [k + 1 for k in keys[:-1]]
-    return len(frames) + sum(k - lo + 1 for k, lo in zip(keys, lows, strict=True) if k > lo)
 
 
 def _status_line(result) -> str:

@@ -26,8 +26,8 @@ from .io import POSE_COLUMNS, read_csv_rows, write_table
 from .model import FlyModel, normalize_state, split_state
 
 __all__ = ["CLICKS", "KEYFRAME_COLUMNS", "PARTS_SET", "Keyframe", "correct_part",
-           "keyframes_shape", "read_keyframes", "track_with_keyframes", "triangulate_clicks",
-           "write_keyframes"]
+           "keyframe_work", "keyframes_shape", "read_keyframes", "track_with_keyframes",
+           "triangulate_clicks", "write_keyframes"]
 
 KEYFRAME_COLUMNS = POSE_COLUMNS + ("parts",)
 PARTS_SET = ("body", "left_wing", "right_wing")
@@ -215,34 +215,38 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
                           anchors=anchors, progress=progress)
     shape = fwd.shape
     rows = {int(k): (fwd, i) for i, k in enumerate(fwd.frames)}
-    keys = sorted(anchors)
-    lows = [frames.start] + [k + 1 for k in keys[:-1]]
-    for k, lo in zip(keys, lows, strict=True):
-        if k - 1 < lo:
-            continue
+    for k, lo in _backward_spans(frames, anchors):
         back = track_recording(rec, frames=range(k, lo - 1, -1), prior=prior, config=config,
                                shape=shape, anchors={k: anchors[k]}, progress=progress)
         for i, f in enumerate(back.frames):
             f = int(f)
             if f == k or f not in rows or frame_rank(back, i) < frame_rank(*rows[f]):
                 rows[f] = (back, i)
-    return merge_results(fwd, rows, keyframes=keys)
+    return merge_results(fwd, rows, keyframes=sorted(anchors))
+
+
+def _backward_spans(frames: range, keyframes) -> list[tuple[int, int]]:
+    """(keyframe, lowest frame) of each backward pass: from each keyframe in ``frames``
+    down to the frame after the keyframe before it, or to the first frame."""
+    keys = sorted(k for k in keyframes if k in frames)
+    lows = [frames.start] + [k + 1 for k in keys[:-1]]
+    return [(k, lo) for k, lo in zip(keys, lows, strict=True) if k > lo]
+
+
+def keyframe_work(frames: range, keyframes) -> int:
+    """How many frames a keyframed track processes: the forward pass and the backward ones
+    (for a progress bar)."""
+    return len(frames) + sum(k - lo + 1 for k, lo in _backward_spans(frames, keyframes))
 
 
 def keyframes_shape(path: str | Path):
     """The fly shape the keyframes in ``path`` were set with: that of the track beside
     them (its track.h5), or None (the tracker's own start then gives it)."""
-    import json
-
-    import h5py
-
+    from .analysis import track_meta
     from .model import FlyShape
 
-    h5 = Path(path).parent / "track.h5"
-    if not h5.exists():
-        return None
-    with h5py.File(h5, "r") as f:
-        return FlyShape(**json.loads(f.attrs["shape"])) if "shape" in f.attrs else None
+    meta = track_meta(Path(path).parent)
+    return FlyShape(**meta["shape"]) if "shape" in meta else None
 
 
 def _span(keyframes) -> str:

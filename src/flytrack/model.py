@@ -107,6 +107,14 @@ def body_turn_deg(a, b) -> float:
                              * Rotation.from_quat(np.asarray(b, float)[3:7])).magnitude()))
 
 
+def wing_turn_deg(a, b) -> float:
+    """The larger of the angles (deg) between the two states' (15,) wing rotations."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    qa, qb = np.stack([a[7:11], a[11:15]]), np.stack([b[7:11], b[11:15]])
+    d = (Rotation.from_quat(qa).inv() * Rotation.from_quat(qb)).magnitude()
+    return float(np.rad2deg(d.max()))
+
+
 def rotations(q) -> Rotation:
     """A scipy Rotation of quaternions of any leading shape (flattened)."""
     q = np.asarray(q, dtype=float)

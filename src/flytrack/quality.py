@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 from .register import GROUP_INDEX
 
 __all__ = ["EVIDENCE", "PART_STATUS_COLUMNS", "QualityConfig", "frame_evidence",
-           "part_statuses"]
+           "frame_status", "judge_poses", "part_statuses", "state_evidence"]
 
 PARTS3 = ("body", "left_wing", "right_wing")
 PART_STATUS_COLUMNS = ("body_status", "left_wing_status", "right_wing_status")
@@ -96,6 +96,22 @@ def frame_evidence(x: np.ndarray, prev: np.ndarray | None, dt: float, targets, m
     return out
 
 
+def state_evidence(model, x: np.ndarray, prev: np.ndarray | None, dt: float, cameras,
+                   targets, register_cfg):
+    """The evidence of state x on a frame's targets when it was not just fitted (a pose
+    given, found or judged): renders its part masks and registers it once. Returns the
+    evidence, the correspondences, the part masks and the mean edge residual (px)."""
+    from .filter import mean_residual_px
+    from .recover import part_masks
+    from .register import register
+
+    masks = part_masks(model, x, cameras, targets)
+    corr = register(model, x, cameras, targets, register_cfg)
+    ev = frame_evidence(x, prev, dt, targets, masks, corr, register_cfg.max_points_per_group)
+    rpx = mean_residual_px(model, x, corr) if len(corr) else float("nan")
+    return ev, corr, masks, rpx
+
+
 @dataclass(frozen=True)
 class QualityConfig:
     """Thresholds of the per-part statuses (measured: README, "Quality flags").
@@ -160,6 +176,14 @@ def part_statuses(evidence: dict[str, np.ndarray], status: list[str],
     return out
 
 
+def frame_status(evidence: dict[str, float], status: str = "fitted",
+                 cfg: QualityConfig | None = None) -> str:
+    """One frame's status from its evidence (``EVIDENCE`` -> value), as
+    :func:`part_statuses` gives it in a track."""
+    one = {n: np.array([v], float) for n, v in evidence.items()}
+    return part_statuses(one, [status], cfg)["status"][0]
+
+
 def judge_poses(rec, frames, states: np.ndarray, shape, *, cfg: QualityConfig | None = None,
                 register_cfg=None, segment_cfg=None) -> dict:
     """Evidence and statuses of given poses (one per frame of ``frames``) on a recording's
@@ -168,8 +192,7 @@ def judge_poses(rec, frames, states: np.ndarray, shape, *, cfg: QualityConfig | 
     or held fixed."""
     from .init import registration_model
     from .pipeline import segmented_frames
-    from .recover import part_masks
-    from .register import RegisterConfig, register
+    from .register import RegisterConfig
     from .segment import SegmentConfig, make_segmenters
 
     rc = register_cfg or RegisterConfig()
@@ -186,10 +209,8 @@ def judge_poses(rec, frames, states: np.ndarray, shape, *, cfg: QualityConfig | 
             status.append("lost" if not np.all(np.isfinite(x)) else "predicted")
             prev = None
             continue
-        masks = part_masks(model, x, rec.cameras, targets)
-        corr = register(model, x, rec.cameras, targets, rc)
-        for n, v in frame_evidence(x, prev, 1.0 / rec.fps, targets, masks, corr,
-                                   rc.max_points_per_group).items():
+        frame_ev = state_evidence(model, x, prev, 1.0 / rec.fps, rec.cameras, targets, rc)[0]
+        for n, v in frame_ev.items():
             ev[n][i] = v
         status.append("fitted")
         prev = x

@@ -21,12 +21,13 @@ the run, where there is one.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .errors import RecordingError
-from .model import body_turn_deg
+from .model import body_turn_deg, wing_turn_deg
 
 __all__ = ["RepairConfig", "repair_track"]
 
@@ -64,31 +65,21 @@ def _flagged_spans(result, min_span: int) -> list[tuple[int, int]]:
     return out
 
 
-def _largest_turn(a: np.ndarray, b: np.ndarray) -> float:
-    from scipy.spatial.transform import Rotation
-
-    worst = body_turn_deg(a, b)
-    for sl in (slice(7, 11), slice(11, 15)):
-        d = (Rotation.from_quat(a[sl]).inv() * Rotation.from_quat(b[sl])).magnitude()
-        worst = max(worst, float(np.rad2deg(d)))
-    return worst
-
-
-def _search(rec, frames, shape, cfg, track_cfg):
-    """The fly found from the masks at each of ``frames``: frame -> state or None."""
+def _search(rec, frames, model, segs, track_cfg):
+    """The fly (of ``model``'s shape) found from the masks at each of ``frames``, segmented
+    by ``segs``: frame -> state, or None where none was found or it is not judged ok."""
     from .autoinit import AutoInitConfig, auto_initialize
-    from .init import registration_model
     from .pipeline import segmented_frames
-    from .quality import frame_evidence, part_statuses
-    from .recover import part_masks
-    from .register import register
-    from .segment import make_segmenters
+    from .quality import frame_status, state_evidence
 
-    model = registration_model(shape)
+    # the start's own judgement is left to the quality rules, which know the track's fly
     acfg = AutoInitConfig(fit_shape=False, keep_scale=True, min_iou=0.0, max_residual_px=1e3,
                           max_residual_bl=1.0, min_wing_precision=0.0)
-    segs = make_segmenters(rec, track_cfg.segment)
     rc = track_cfg.register
+    shape = model.shape
+    # fresh segmenters (their mixture and history start anew) with the backgrounds kept:
+    # an estimated background is not estimated again for every search
+    segs = copy.deepcopy(segs)
     out = {}
     for k, targets in segmented_frames(rec, frames, segs, rc, read_workers=0):
         try:
@@ -98,13 +89,8 @@ def _search(rec, frames, shape, cfg, track_cfg):
             out[k] = None
             continue
         x = found.state
-        masks = part_masks(model, x, rec.cameras, targets)
-        corr = register(model, x, rec.cameras, targets, rc)
-        ev = frame_evidence(x, None, 1.0 / rec.fps, targets, masks, corr,
-                            rc.max_points_per_group)
-        ok = part_statuses({n: np.array([v]) for n, v in ev.items()}, ["fitted"],
-                           track_cfg.quality)["status"][0] == "ok"
-        out[k] = x if ok else None
+        ev = state_evidence(model, x, None, 1.0 / rec.fps, rec.cameras, targets, rc)[0]
+        out[k] = x if frame_status(ev, cfg=track_cfg.quality) == "ok" else None
     return out
 
 
@@ -113,6 +99,8 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
 
     Returns the repaired result and the frames where the fly was found again.
     """
+    from .init import registration_model
+    from .segment import make_segmenters
     from .track import TrackConfig, frame_rank, merge_results, track_recording
 
     tcfg = config or TrackConfig()
@@ -123,6 +111,8 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
     inner = replace(tcfg, repair=replace(cfg, enabled=False))
     last = int(result.frames[-1])
     rate = tcfg.max_body_rate_deg_s or 3.0e4  # deg/s: how fast a fly's body can turn
+    model = registration_model(result.shape)
+    segs = make_segmenters(rec, tcfg.segment)
     found_at: list[int] = []
     tried: set[int] = set()
     searches = 0
@@ -145,7 +135,7 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
                 continue
             tried.add(a)
             searches += 2
-            got = _search(rec, [a, b], result.shape, cfg, inner)
+            got = _search(rec, [a, b], model, segs, inner)
 
             xa, xb = got.get(a), got.get(b)
             if xa is None or xb is None or body_turn_deg(xa, xb) > cfg.agree_deg:
@@ -160,8 +150,8 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
             continue
         a, xa = anchor
         found_at.append(a)
-        rows = {int(f): (result, i) for i, f in enumerate(result.frames)}
         old = {int(f): i for i, f in enumerate(result.frames)}
+        rows = {f: (result, i) for f, i in old.items()}
         runs = {"agree": 0, "flagged": 0}
 
         def rejoined(k, x, status, old=old, runs=runs, before=result):
@@ -173,7 +163,8 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
             if i is None or before.status[i] != "ok":
                 runs["agree"] = 0
                 return False
-            close = _largest_turn(x, before.state[i]) <= cfg.rejoin_deg
+            close = max(body_turn_deg(x, before.state[i]),
+                        wing_turn_deg(x, before.state[i])) <= cfg.rejoin_deg
             runs["agree"] = runs["agree"] + 1 if close else 0
             return runs["agree"] >= cfg.rejoin_frames
 

@@ -107,10 +107,10 @@ class ReviewSession:
             return {}
         return read_keyframes(self.keyframes_path)
 
-    def state(self, k: int, *, pending: bool = True) -> np.ndarray:
+    def state(self, k: int) -> np.ndarray:
         """The pose shown at frame k: an unsaved correction, a keyframe, or the track's."""
         with self.lock:
-            if pending and k in self.pending:
+            if k in self.pending:
                 return self.pending[k].state
             if k in self.keyframes:
                 return self.keyframes[k].state

@@ -20,13 +20,21 @@ import numpy as np
 
 from .autoinit import auto_initialize
 from .errors import RecordingError
-from .filter import FilterConfig, mean_residual_px, process_noise, update
+from .filter import FilterConfig, process_noise, update
 from .init import pose_from_landmarks, registration_model, triangulate_init_points
 from .io import Recording
-from .model import FlyModel, FlyShape, body_turn_deg
+from .model import FlyModel, FlyShape, body_turn_deg, wing_turn_deg
 from .pipeline import segmented_frames
 from .prior import MotionDatabase, constant_velocity
-from .quality import EVIDENCE, PART_STATUS_COLUMNS, QualityConfig, frame_evidence, part_statuses
+from .quality import (
+    EVIDENCE,
+    PART_STATUS_COLUMNS,
+    QualityConfig,
+    frame_evidence,
+    frame_status,
+    part_statuses,
+    state_evidence,
+)
 from .recover import (
     RecoverConfig,
     check_wings,
@@ -186,17 +194,6 @@ def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackCon
     return x, shape
 
 
-def _wing_disagreement(a: np.ndarray, b: np.ndarray) -> float:
-    """Largest angle (deg) between the two states' wing rotations."""
-    from scipy.spatial.transform import Rotation
-
-    out = 0.0
-    for sl in (slice(7, 11), slice(11, 15)):
-        d = (Rotation.from_quat(a[sl]).inv() * Rotation.from_quat(b[sl])).magnitude()
-        out = max(out, float(np.rad2deg(d)))
-    return out
-
-
 def _fit_cost(upd) -> float:
     """How badly an update's final state fits: mean residual (px), inf without edges."""
     n = len(upd.corr)
@@ -346,14 +343,10 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 hist_start = len(states)
                 if prior is not None:
                     prior.reset()
-                corr = register(model, x, cams, targets, cfg.register)
-                nc = corr.per_camera(n_cam)
-                rpx = mean_residual_px(model, x, corr) if len(corr) else float("nan")
-                masks = part_masks(model, x, cams, targets)
-                iou = silhouette_iou(masks, targets)
-                ev = frame_evidence(x, None, dt, targets, masks, corr,
-                                    cfg.register.max_points_per_group)
-                keep(k, x, P, rpx, nc, iou, "ok", 0, False, ev)
+                ev, corr, masks, rpx = state_evidence(model, x, None, dt, cams, targets,
+                                                      cfg.register)
+                keep(k, x, P, rpx, corr.per_camera(n_cam), silhouette_iou(masks, targets),
+                     "ok", 0, False, ev)
                 t_wait = time.perf_counter()
                 continue
             if model is None:
@@ -388,7 +381,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             fcfg = cfg.filter if not first else replace(
                 cfg.filter, iterations=cfg.init_iterations, full_every=1)
             cv = constant_velocity(since[-2], since[-1]) if prior_used else None
-            if cv is not None and _wing_disagreement(cv, x_pred) > cfg.hypothesis_deg:
+            if cv is not None and wing_turn_deg(cv, x_pred) > cfg.hypothesis_deg:
                 # the database and constant velocity disagree: a short fit from each, then
                 # the better one goes on (a slow drift does not show in one fit's residual)
                 short = replace(fcfg, iterations=cfg.hypothesis_iterations)
@@ -434,11 +427,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 view_notes.append({"camera": rec.camera_names[c], "frame": int(k), "why": why})
             timing["quality"] += time.perf_counter() - t3
             keep(k, x, P, rpx, nc, iou, st, upd.iterations, prior_used, ev)
-            if stop is not None:
-                judged = st if st != "fitted" else part_statuses(
-                    {n: np.array([v]) for n, v in ev.items()}, [st], cfg.quality)["status"][0]
-                if stop(k, x, judged):
-                    break
+            if stop is not None and stop(k, x, frame_status(ev, st, cfg.quality)):
+                break
             t_wait = time.perf_counter()
     except RecordingError as exc:
         if not done:
@@ -476,8 +466,7 @@ def frame_rank(result: TrackResult, i: int) -> tuple[int, float]:
     st = result.status[i]
     if st in ("predicted", "lost"):
         return 4, np.inf
-    flagged = sum(result.part_status[c][i] != "ok" for c in PART_STATUS_COLUMNS
-                  if c in result.part_status) if result.part_status else int(st != "ok")
+    flagged = sum(result.part_status[c][i] != "ok" for c in PART_STATUS_COLUMNS)
     iou = result.iou[i]
     m = float(np.mean(iou[np.isfinite(iou)])) if np.any(np.isfinite(iou)) else 0.0
     r = result.residual_px[i]
@@ -494,10 +483,8 @@ def merge_results(base: TrackResult, rows: dict[int, tuple[TrackResult, int]],
     def stack(name):
         return np.asarray([getattr(r, name)[i] for r, i in pick])
 
-    parts = {c: [r.part_status.get(c, r.status)[i] for r, i in pick]
-             for c in PART_STATUS_COLUMNS}
-    evidence = {n: np.array([r.evidence[n][i] if n in r.evidence else np.nan
-                             for r, i in pick]) for n in EVIDENCE}
+    parts = {c: [r.part_status[c][i] for r, i in pick] for c in PART_STATUS_COLUMNS}
+    evidence = {n: np.array([r.evidence[n][i] for r, i in pick]) for n in EVIDENCE}
     notes = []
     for r in {id(r): r for r, _ in pick}.values():
         notes += [n for n in r.view_notes if n not in notes and n["frame"] in rows]
