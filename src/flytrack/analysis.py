@@ -119,7 +119,10 @@ def run_kinematics(out: str | Path, *, fps: float | None = None, up=None,
                              "wing_cutoff_hz": wing_cutoff_hz,
                              "body_cutoff_hz": body_cutoff_hz} if smooth else None)
     summary["warnings"] = messages
-    summary["unusable_views"] = track_meta(out).get("view_notes", [])
+    meta = track_meta(out)
+    summary["unusable_views"] = meta.get("view_notes", [])
+    # frames where a wing was found turned over about its span and set right (wingflip.py)
+    summary["turned_over_frames"] = {w: len(f) for w, f in meta.get("turned_over", {}).items()}
     quality = frame_quality(out, poses.frames)
     summary["flagged_frames"] = int(sum(q != "ok" for q in quality))
     write_table(out / "kinematics.csv", KINEMATICS_COLUMNS + ("quality",),
@@ -176,8 +179,8 @@ def _flagged_in(quality: list[str], frames, stroke: dict) -> int:
 
 def track_meta(out: str | Path) -> dict:
     """The attributes of a track's ``track.h5`` (JSON ones decoded): options, inputs_sha256,
-    cameras, view_notes, keyframes, up, shape, fps, message, flytrack_version; empty
-    without a track.h5."""
+    cameras, view_notes, keyframes, turned_over, up, shape, fps, message, flytrack_version;
+    empty without a track.h5."""
     h5 = Path(out) / "track.h5"
     if not h5.exists():
         return {}
@@ -185,8 +188,8 @@ def track_meta(out: str | Path) -> dict:
 
     meta: dict = {}
     with h5py.File(h5, "r") as f:
-        for k in ("options", "inputs_sha256", "cameras", "view_notes", "keyframes", "up",
-                  "shape"):
+        for k in ("options", "inputs_sha256", "cameras", "view_notes", "keyframes",
+                  "turned_over", "up", "shape"):
             if k in f.attrs:
                 meta[k] = json.loads(f.attrs[k])
         if "fps" in f.attrs:

@@ -205,7 +205,7 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
 
     Returns one TrackResult over ``frames``; its ``keyframes`` lists the anchored frames.
     """
-    from .track import frame_rank, merge_results, track_recording
+    from .track import TrackConfig, frame_rank, merge_results, track_recording
 
     anchors = {k: kf.state for k, kf in keyframes.items() if k in frames}
     if not anchors:
@@ -222,7 +222,10 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
             f = int(f)
             if f == k or f not in rows or frame_rank(back, i) < frame_rank(*rows[f]):
                 rows[f] = (back, i)
-    return merge_results(fwd, rows, keyframes=sorted(anchors))
+    from .wingflip import flip_result
+
+    merged = merge_results(fwd, rows, keyframes=sorted(anchors))
+    return flip_result(merged, (config or TrackConfig()).flip)
 
 
 def _backward_spans(frames: range, keyframes) -> list[tuple[int, int]]:

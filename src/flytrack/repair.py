@@ -108,7 +108,8 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
     if not cfg.enabled or result.n == 0:
         return result, []
     # the passes of the repair do not repair themselves
-    inner = replace(tcfg, repair=replace(cfg, enabled=False))
+    inner = replace(tcfg, repair=replace(cfg, enabled=False),
+                    flip=replace(tcfg.flip, enabled=False))  # the whole track, once
     last = int(result.frames[-1])
     rate = tcfg.max_body_rate_deg_s or 3.0e4  # deg/s: how fast a fly's body can turn
     model = registration_model(result.shape)

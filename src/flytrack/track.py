@@ -45,6 +45,7 @@ from .recover import (
 )
 from .register import GROUP_INDEX, RegisterConfig, register, research
 from .repair import RepairConfig
+from .wingflip import FlipConfig, flip_result
 from .segment import SegmentConfig, make_segmenters
 from .shape_fit import fit_body_shape
 
@@ -86,6 +87,8 @@ class TrackConfig:
     # instead of re-rendering its occluding contour (15-25 % faster; mixed on hard cases)
     refine_by_search: bool = False
     recover: RecoverConfig = field(default_factory=RecoverConfig)
+    # each wing's turn-over about its span resolved over the whole track (wingflip.py)
+    flip: FlipConfig = field(default_factory=FlipConfig)
     # no fly turns its body faster than this (real take-offs and escapes: up to about
     # 2e4 deg/s); a fit that does was dragged by a wing: fitted again with the wings kept
     # from moving the body, and the body's turn bounded to this
@@ -120,6 +123,8 @@ class TrackResult:
     evidence: dict = field(default_factory=dict)
     #: frames where the fly, lost, was found again from the masks (repair.py)
     found_again: list = field(default_factory=list)
+    #: wing -> frames where the tracked wing was turned over about its span (wingflip.py)
+    turned_over: dict = field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -456,6 +461,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
 
         result, found = repair_track(rec, result, prior=prior, config=cfg, progress=progress)
         result.found_again = found
+    if not anchors and getattr(frames, "step", 1) > 0:  # keyframes: once all passes are in
+        result = flip_result(result, cfg.flip)
     return result
 
 

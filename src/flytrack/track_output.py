@@ -74,6 +74,7 @@ def write_track(result: TrackResult, out: str | Path, *, up=(0.0, 0.0, 1.0),
             f.attrs["message"] = result.message
             f.attrs["view_notes"] = json.dumps(result.view_notes)
             f.attrs["keyframes"] = json.dumps([int(k) for k in result.keyframes])
+            f.attrs["turned_over"] = json.dumps(result.turned_over)
             f.attrs["inputs_sha256"] = json.dumps(inputs or {})
             f.attrs["state_layout"] = "T(3) Qb(4) Qlw(4) Qrw(4), quaternions x y z w"
     if n:
