@@ -84,6 +84,19 @@ def test_body_axis_and_automatic_start_on_an_upside_down_fly(tmp_path):
                          distinct_body_deg=0.0)
     with pytest.raises(RecordingError, match="about equally well"):
         auto_initialize(rec.cameras, targets, cfg=tie)
+    # a fly found again: near its last good pose, the tie goes to the nearer body
+    near = auto_initialize(rec.cameras, targets, cfg=tie, near=truth, near_deg=40.0)
+    body = (Rotation.from_quat(near.state[3:7]).inv() * Rotation.from_quat(truth[3:7]))
+    assert np.degrees(body.magnitude()) < 5
+    # and only bodies within reach are tried: near the fly turned end for end, the pose
+    # found is the reversed one, whatever the masks prefer
+    turned = truth.copy()
+    turned[3:7] = (Rotation.from_quat(truth[3:7]) * Rotation.from_euler("z", 180,
+                                                                        degrees=True)).as_quat()
+    loose = AutoInitConfig(min_iou=0.0, max_residual_px=1e3, min_wing_precision=0.0)
+    rev = auto_initialize(rec.cameras, targets, cfg=loose, near=turned, near_deg=40.0)
+    body = (Rotation.from_quat(rev.state[3:7]).inv() * Rotation.from_quat(turned[3:7]))
+    assert np.degrees(body.magnitude()) < 45
 
 
 def test_polygon_spans_match_opencv_but_for_edge_pixels():

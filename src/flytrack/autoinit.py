@@ -638,9 +638,15 @@ def _length_px(shape: FlyShape, x: np.ndarray, cameras) -> float:
 
 def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
                     cfg: AutoInitConfig | None = None,
-                    filter_cfg: FilterConfig | None = None, register_cfg=None
+                    filter_cfg: FilterConfig | None = None, register_cfg=None,
+                    near: np.ndarray | None = None, near_deg: float = 180.0
                     ) -> AutoInitResult:
     """The first frame's state and shape from its segmented views (see the module).
+
+    ``near`` (a state) and ``near_deg``: the body is known to be within ``near_deg`` of
+    ``near``'s (a fly found again: its last good pose and how far it can have turned since),
+    so only body hypotheses within that reach are tried, and of two poses that fit about
+    equally well the nearer one is taken.
 
     Raises RecordingError, with the numbers, when no hypothesis fits or two fit equally.
     """
@@ -654,6 +660,17 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
         shape = shape.scaled(float(np.clip(length / shape.length, 0.4, 2.5)))
     q0 = np.array([0.0, 0.0, 0.0, 1.0])
     frames = _body_frames(axis, cfg.rolls)
+    hyps = list(enumerate(frames))  # (index: its axis direction is index // rolls, Rb)
+    Rn = None
+    if near is not None:
+        Rn = Rotation.from_quat(np.asarray(near, float)[3:7])
+        turn = np.rad2deg((Rn.inv() * Rotation.from_matrix(frames)).magnitude())
+        reach = near_deg + 0.5 * 360.0 / cfg.rolls  # the grid's spacing
+        hyps = [h for h, t in zip(hyps, turn, strict=True) if t <= reach] or [
+            hyps[int(np.argmin(turn))]]
+
+    def nearness(x):  # deg from the known body
+        return float(np.rad2deg((Rn.inv() * Rotation.from_quat(x[3:7])).magnitude()))
 
     def body_state(shp, Rb):
         # the body's centre: the point of the model whose silhouette's centroid we measured
@@ -677,7 +694,7 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
                                max_evaluations=cfg.direction_evaluations).shape, x)
     # every body hypothesis with its wings placed, ranked by the whole model's overlap
     bodies = []
-    for i, Rb in enumerate(frames):
+    for i, Rb in hyps:
         shp = shapes[i // cfg.rolls]
         x, score = search.place(shp, body_state(shp, Rb), cfg.rotations, cfg.placement_px)
         bodies.append((score, x, shp))
@@ -700,12 +717,16 @@ def auto_initialize(cameras, targets, shape: FlyShape | None = None, *,
             log.debug("runner-up finished: overlap %.3f against %.3f", second[0], iou,
                       extra={"state": second[2].x, "stage": "runner-up"})
             apart = body_turn_deg(second[2].x, fit.x)
-            if abs(second[0] - iou) < cfg.tie_margin and apart > cfg.distinct_body_deg:
+            tie = abs(second[0] - iou) < cfg.tie_margin and apart > cfg.distinct_body_deg
+            if tie and Rn is not None:  # the nearer of the two
+                if nearness(second[2].x) < nearness(fit.x):
+                    iou, prec, fit, shape = second
+            elif tie:
                 raise RecordingError(
                     f"automatic initialization failed: two poses with bodies {apart:.0f} deg "
                     f"apart fit the masks about equally well (overlaps {iou:.3f} and "
                     f"{second[0]:.3f}); give init points (init_points.csv)")
-            if second[0] > iou:
+            elif second[0] > iou:
                 iou, prec, fit, shape = second
     res = fit.residual_px
     worst_wing = min(prec.values())

@@ -4,12 +4,14 @@ Tracking is offline, so a failure need not be carried to the end of the recordin
 the forward pass, each run of at least ``min_span`` flagged frames (quality.py) is searched
 for the fly from its masks alone (the automatic initialization, with the track's own shape)
 every ``search_every`` frames. One frame's masks do not decide the body: a pose rolled over
-by 90 deg, or turned end for end, can explain the silhouettes about as well. So a pose
-found is taken only when it is judged ``ok``, when another search ``pair_gap`` frames later
-finds a body within ``agree_deg`` of it, and when it is within reach of the last ``ok``
-frame before the run: the tracker's body-rate bound over the time between, plus
-``reach_margin_deg``, at most ``max_reach_deg``. (A third search where the two disagree
-was tried: it took wrong poses more often than it found right ones, README.)
+by 90 deg, or turned end for end, can explain the silhouettes about as well (a small fly's
+head and tail look alike). So the search tries only bodies within reach of the last ``ok``
+frame before the run (the tracker's body-rate bound over the time between, plus
+``reach_margin_deg``, at most ``max_reach_deg``), and a pose found is taken only when it is
+judged ``ok`` and another search ``pair_gap`` frames later finds a body within
+``agree_deg`` of it (or, close to the last ``ok`` frame, where the reach is at most
+``alone_reach_deg``, finds none). (A third search where the two disagree was tried: it took wrong poses
+more often than it found right ones, README.)
 
 From a pose taken, the fly is tracked forward (until it meets the earlier track again,
 agreeing, where that was ``ok``, or is lost again) and backward over the flagged run. Each
@@ -41,9 +43,13 @@ class RepairConfig:
     search_every: int = 12
     pair_gap: int = 2
     agree_deg: float = 20.0
+    #: a pose found where the second search finds none is taken alone when the body can
+    #: have turned at most this far since the last ok frame (the search tried no other)
+    alone_reach_deg: float = 45.0
     reach_margin_deg: float = 20.0
     max_reach_deg: float = 90.0
-    max_searches: int = 12  # per recording: each costs about a second
+    #: searches per 100 frames tracked (at least 12 in all): each costs about half a second
+    searches_per_100: float = 8.0
     #: where the earlier track was ok, the new one ends once it agrees for this many frames
     rejoin_frames: int = 3
     rejoin_deg: float = 10.0
@@ -65,9 +71,10 @@ def _flagged_spans(result, min_span: int) -> list[tuple[int, int]]:
     return out
 
 
-def _search(rec, frames, model, segs, track_cfg):
+def _search(rec, frames, model, segs, track_cfg, near=None, near_deg=180.0):
     """The fly (of ``model``'s shape) found from the masks at each of ``frames``, segmented
-    by ``segs``: frame -> state, or None where none was found or it is not judged ok."""
+    by ``segs``: frame -> state, or None where none was found or it is not judged ok.
+    ``near``, ``near_deg``: the body is sought within that reach of ``near``'s only."""
     from .autoinit import AutoInitConfig, auto_initialize
     from .pipeline import segmented_frames
     from .quality import frame_status, state_evidence
@@ -84,7 +91,8 @@ def _search(rec, frames, model, segs, track_cfg):
     for k, targets in segmented_frames(rec, frames, segs, rc, read_workers=0):
         try:
             found = auto_initialize(rec.cameras, targets, shape, cfg=acfg,
-                                    filter_cfg=track_cfg.filter, register_cfg=rc)
+                                    filter_cfg=track_cfg.filter, register_cfg=rc,
+                                    near=near, near_deg=near_deg)
         except RecordingError:
             out[k] = None
             continue
@@ -118,7 +126,8 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
     tried: set[int] = set()
     searches = 0
     handled: set[tuple[int, int]] = set()
-    while searches < cfg.max_searches:
+    budget = max(12, int(np.ceil(cfg.searches_per_100 * result.n / 100.0)))
+    while searches < budget:
         spans = [s for s in _flagged_spans(result, cfg.min_span) if s not in handled]
         if not spans:
             break
@@ -129,21 +138,24 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
         anchor = None
         for a in range(s, e + 1, cfg.search_every):
             b = a + cfg.pair_gap
-            if b > last or searches >= cfg.max_searches:
+            if b > last or searches >= budget:
                 break
             # not again where a search was made, nor right after a pose found
             if a in tried or any(0 <= a - f < cfg.search_every for f in found_at):
                 continue
             tried.add(a)
             searches += 2
-            got = _search(rec, [a, b], model, segs, inner)
+            reach = 180.0 if last_ok is None else min(
+                rate * (a - last_ok[0]) / rec.fps + cfg.reach_margin_deg, cfg.max_reach_deg)
+            near = None if last_ok is None else last_ok[1]
+            got = _search(rec, [a, b], model, segs, inner, near, reach)
 
             xa, xb = got.get(a), got.get(b)
-            if xa is None or xb is None or body_turn_deg(xa, xb) > cfg.agree_deg:
+            if xa is None or (xb is not None and body_turn_deg(xa, xb) > cfg.agree_deg):
                 continue
-            if last_ok is not None and body_turn_deg(last_ok[1], xa) > min(
-                    rate * (a - last_ok[0]) / rec.fps + cfg.reach_margin_deg,
-                    cfg.max_reach_deg):
+            if xb is None and reach > cfg.alone_reach_deg:  # only close to the last ok
+                continue
+            if last_ok is not None and body_turn_deg(last_ok[1], xa) > reach:
                 continue
             anchor = (a, xa)
             break

@@ -83,6 +83,11 @@ class TrackConfig:
     # the animal's, and on fast escapes the fitted body tracked worse; off by default
     fit_shape: bool = False
     auto_init: bool = False  # initialize from the masks even when there are init points
+    # where the masks alone do not give the first frame's pose (wings folded over the
+    # body at a take-off), the start is sought every ``auto_start_every`` frames, up to
+    # ``auto_start_tries`` times, and the frames before it are tracked backwards
+    auto_start_every: int = 5
+    auto_start_tries: int = 12
     # between full registrations, search the body's edges again from the same model points
     # instead of re-rendering its occluding contour (15-25 % faster; mixed on hard cases)
     refine_by_search: bool = False
@@ -282,6 +287,42 @@ def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine
     return update(model, x_pred, P_pred, correspond, alone, refine, x_start=start), lost, None
 
 
+def _auto_start(rec: Recording, frames: range, shape: FlyShape | None, cfg: TrackConfig
+                ) -> tuple[int, np.ndarray, FlyShape]:
+    """The first frame of ``frames`` (tried every ``auto_start_every``) whose pose the
+    masks alone give: (frame, state, shape); the first frame's error when none does."""
+    tries = list(frames[:: cfg.auto_start_every][: cfg.auto_start_tries])
+    first_error = None
+    segs = make_segmenters(rec, cfg.segment)
+    for k, targets in segmented_frames(rec, tries, segs, cfg.register, read_workers=0):
+        try:
+            found = auto_initialize(rec.cameras, targets, shape, filter_cfg=cfg.filter,
+                                    register_cfg=cfg.register)
+        except RecordingError as exc:
+            first_error = first_error or exc
+            continue
+        return int(k), found.state, found.shape
+    raise RecordingError(f"{rec.path}: {first_error} (tried frames {tries[0]} to "
+                         f"{tries[-1]})")
+
+
+def _track_both_ways(rec, frames: range, k0: int, x0, shape, prior, cfg, progress
+                     ) -> TrackResult:
+    """``frames`` tracked forward from frame k0 (pose x0) and backward from it to the
+    first, as one result (before the repair and the wings' turn-over)."""
+    inner = replace(cfg, repair=replace(cfg.repair, enabled=False),
+                    flip=replace(cfg.flip, enabled=False))
+    fwd = track_recording(rec, frames=range(k0, frames.stop), prior=prior, config=inner,
+                          shape=shape, initial=x0, progress=progress)
+    rows = {int(f): (fwd, i) for i, f in enumerate(fwd.frames)}
+    if fwd.message:  # a corrupt frame: what was tracked so far
+        return fwd
+    back = track_recording(rec, frames=range(k0, frames.start - 1, -1), prior=prior,
+                           config=inner, shape=fwd.shape, initial=x0, progress=progress)
+    rows.update({int(f): (back, i) for i, f in enumerate(back.frames) if f < k0})
+    return merge_results(fwd, rows, message=back.message)
+
+
 def track_recording(rec: Recording, *, frames: range | None = None,
                     prior: MotionDatabase | None = None, config: TrackConfig | None = None,
                     shape: FlyShape | None = None, initial: np.ndarray | None = None,
@@ -299,6 +340,13 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     """
     cfg = config or TrackConfig()
     frames = frames if frames is not None else range(rec.first_frame, rec.n_frames)
+    forward = getattr(frames, "step", 1) > 0
+    if (initial is None and not anchors and forward and len(frames) > 1
+            and (rec.init_points is None or cfg.auto_init)):
+        k0, initial, shape = _auto_start(rec, frames, shape, cfg)
+        if k0 != frames[0]:
+            result = _track_both_ways(rec, frames, k0, initial, shape, prior, cfg, progress)
+            return _finish(rec, result, frames, prior, cfg, progress)
     if prior is not None:
         prior.reset()
     segs = make_segmenters(rec, cfg.segment)
@@ -455,15 +503,23 @@ def track_recording(rec: Recording, *, frames: range | None = None,
         camera_names=rec.camera_names, timing=timing, message=message, view_notes=view_notes,
         part_status=flags, evidence=ev,
     )
-    if (cfg.repair.enabled and not anchors and not message and result.n > 1
-            and getattr(frames, "step", 1) > 0):
+    if anchors:  # keyframes.py repairs and turns over once all its passes are in
+        return result
+    return _finish(rec, result, frames, prior, cfg, progress)
+
+
+def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress
+            ) -> TrackResult:
+    """A forward track's flagged runs repaired (repair.py) and its wings' turn-over about
+    the span resolved (wingflip.py)."""
+    if getattr(frames, "step", 1) < 0:
+        return result
+    if cfg.repair.enabled and not result.message and result.n > 1:
         from .repair import repair_track
 
         result, found = repair_track(rec, result, prior=prior, config=cfg, progress=progress)
         result.found_again = found
-    if not anchors and getattr(frames, "step", 1) > 0:  # keyframes: once all passes are in
-        result = flip_result(result, cfg.flip)
-    return result
+    return flip_result(result, cfg.flip)
 
 
 def frame_rank(result: TrackResult, i: int) -> tuple[int, float]:
