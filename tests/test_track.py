@@ -439,3 +439,41 @@ def test_a_fit_that_turns_the_body_faster_than_a_fly_is_bounded(clean_recording)
     same, slowed = _limit_body_rate(model, out, prev, P, prev, dt, correspond, None, cfg, 3.0e4)
     assert not slowed and same is out
 
+
+
+def test_a_start_the_masks_do_not_give_is_sought_later_and_tracked_back(tmp_path_factory,
+                                                                         monkeypatch):
+    """Where the first frame's pose cannot be found from the masks (wings folded at a
+    take-off), the start is the first frame tried whose pose can, and the frames before it
+    are tracked backwards from there: every frame is in the result."""
+    import flytrack.track as T
+    from flytrack.model import body_turn_deg
+
+    flight = model_fly_recording(tmp_path_factory, "late_start", frames=24, size=256,
+                                 fly_px=80.0, seed=12)
+    rec = load_recording(flight)
+    truth = read_pose_csv(flight / "truth.csv")
+    real = T.auto_initialize
+    calls = []
+
+    def folded_at_first(cameras, targets, *a, **kw):
+        calls.append(1)
+        if len(calls) <= 2:  # frames 0 and 5
+            raise RecordingError("automatic initialization failed: no pose fits")
+        return real(cameras, targets, *a, **kw)
+
+    monkeypatch.setattr(T, "auto_initialize", folded_at_first)
+    res = track_recording(rec, frames=range(0, 24), config=TrackConfig(auto_init=True))
+    assert len(calls) == 3
+    assert list(res.frames) == list(range(24))
+    err = [body_turn_deg(res.state[i], truth[i]) for i in range(24)]
+    assert max(err[:10]) < 8, err  # frames 0-9 tracked backwards from frame 10
+    # and on from there (a fresh filter): within reach, and flagged where it drifts
+    assert max(err) < 25
+    assert all(res.status[i] != "ok" for i in range(24) if err[i] > 8)
+    # no frame the masks can start from: the first frame's error, and which were tried
+    calls.clear()
+    monkeypatch.setattr(T, "auto_initialize", lambda *a, **k: (_ for _ in ()).throw(
+        RecordingError("automatic initialization failed: no pose fits")))
+    with pytest.raises(RecordingError, match=r"no pose fits \(tried frames 0 to 20\)"):
+        track_recording(rec, frames=range(0, 24), config=TrackConfig(auto_init=True))

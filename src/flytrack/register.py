@@ -55,6 +55,9 @@ class RegisterConfig:
     outlier_mad: float = 3.0
     min_gate_px: float = 2.0
     spline_spacing_px: float = 3.0
+    # an edge found this close to the image's border is where the view cuts the fly, not
+    # the fly's outline: not matched
+    border_px: float = 2.0
 
 
 @dataclass
@@ -258,6 +261,11 @@ def _match(cands: _Candidates | None, cameras: list[Camera], targets,
     good = np.isfinite(offset)
     if wing.any():
         good[wing] &= ~_over_body(atlas, cands.start[wing], cands.cam[wing])
+    if cfg.border_px > 0:
+        size = np.array([(c.width, c.height) for c in cameras], float)[cands.cam]
+        found = cands.start + np.where(good, offset, 0.0)[:, None] * cands.normal
+        good &= np.all((found > cfg.border_px - 0.5) & (found < size - 0.5 - cfg.border_px),
+                       axis=1)
     # the robust gate: offsets far from their camera and part's median are another object's
     good = gate(offset, cands.cam * len(GROUPS) + cands.group, good,
                 len(targets) * len(GROUPS), float(cfg.min_gate_px), float(cfg.outlier_mad))

@@ -66,6 +66,8 @@ class TrackConfig:
     init_refit_iterations: int = 8
     hypothesis_deg: float = 4.0
     hypothesis_iterations: int = 2
+    # also a short fit from the wings held where they were (see the tracker's loop)
+    hold_wings: bool = True
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
@@ -434,15 +436,25 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             fcfg = cfg.filter if not first else replace(
                 cfg.filter, iterations=cfg.init_iterations, full_every=1)
             cv = constant_velocity(since[-2], since[-1]) if prior_used else None
+            starts = [x_pred]
             if cv is not None and wing_turn_deg(cv, x_pred) > cfg.hypothesis_deg:
-                # the database and constant velocity disagree: a short fit from each, then
-                # the better one goes on (a slow drift does not show in one fit's residual)
+                starts.append(cv)  # the database and constant velocity disagree
+            if cfg.hold_wings and not first and since:
+                # the wings where they were: at a stroke reversal, where a prediction that
+                # carries them on overshoots
+                hold = x_pred.copy()
+                hold[7:15] = since[-1][7:15]
+                if wing_turn_deg(hold, x_pred) > cfg.hypothesis_deg:
+                    starts.append(hold)
+            if len(starts) > 1:
+                # a short fit from each, then the better one goes on (a slow drift does not
+                # show in one fit's residual)
                 short = replace(fcfg, iterations=cfg.hypothesis_iterations)
-                a = update(model, x_pred, P_pred, correspond, short, refine)
-                b = update(model, cv, P_pred, correspond, short, refine)
-                start, mean = (a, x_pred) if _fit_cost(a) <= _fit_cost(b) else (b, cv)
+                fits = [update(model, x0, P_pred, correspond, short, refine) for x0 in starts]
+                best = int(np.argmin([_fit_cost(f) for f in fits]))
                 rest = replace(fcfg, iterations=max(fcfg.iterations - short.iterations, 1))
-                upd = update(model, mean, P_pred, correspond, rest, refine, x_start=start.x)
+                upd = update(model, starts[best], P_pred, correspond, rest, refine,
+                             x_start=fits[best].x)
             else:
                 upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
             masks = None  # the final state's part masks, once rendered
