@@ -158,10 +158,11 @@ def flag_line(scores: list[dict]) -> str:
     w = sum(s["wrong"] for s in scores)
     wf = sum(s["wrong_flagged"] for s in scores)
     rf = sum(s["right_flagged"] for s in scores)
-    recall = wf / w if w else float("nan")
-    false = rf / (n - w) if n > w else float("nan")
-    return (f"flags: {w} of {n} frames wrong; {recall:.1%} of them flagged (at least 95 % "
-            f"wanted), {false:.1%} of the right ones (at most 10 %)")
+    false = f"{rf / (n - w):.1%}" if n > w else "none"
+    caught = (f"{wf / w:.1%} of them flagged (at least 95 % wanted)" if w
+              else "none to flag")
+    return (f"flags: {w} of {n} frames wrong; {caught}, {false} of the right ones "
+            "(at most 10 %)")
 
 
 def _header(path: Path) -> list[str]:
