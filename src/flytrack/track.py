@@ -212,6 +212,19 @@ def _fit_cost(upd) -> float:
     return upd.residual_px if n and np.isfinite(upd.residual_px) else np.inf
 
 
+def _rival_costs(fits, miss_px: float) -> np.ndarray:
+    """How badly each of several fits of one frame fits: the mean residual (px) over the
+    most edges any of them matched, an edge it did not match counting ``miss_px`` (a fit
+    that lost its edges has a small mean residual over the few it kept)."""
+    n = np.array([len(f.corr) for f in fits], float)
+    r = np.array([f.residual_px if len(f.corr) and np.isfinite(f.residual_px) else np.inf
+                  for f in fits])
+    top = n.max()
+    if not top > 0:
+        return np.full(len(fits), np.inf)
+    return np.where(n > 0, (r * n + (top - n) * miss_px) / top, np.inf)
+
+
 def unusable_views(model: FlyModel, x: np.ndarray, cameras, targets) -> list[tuple[int, str]]:
     """Views of a frame that the fit could not use although the fly is in them: (camera
     index, why). The fly is in a view when its head, tail and wing tips at state x project
@@ -451,7 +464,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 # show in one fit's residual)
                 short = replace(fcfg, iterations=cfg.hypothesis_iterations)
                 fits = [update(model, x0, P_pred, correspond, short, refine) for x0 in starts]
-                best = int(np.argmin([_fit_cost(f) for f in fits]))
+                best = int(np.argmin(_rival_costs(fits, cfg.register.search_px)))
                 rest = replace(fcfg, iterations=max(fcfg.iterations - short.iterations, 1))
                 upd = update(model, starts[best], P_pred, correspond, rest, refine,
                              x_start=fits[best].x)
