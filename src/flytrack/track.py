@@ -446,7 +446,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 return register(model, x, cams, targets, cfg.register, reuse_wings=corr)
 
             first = not states
-            fcfg = cfg.filter if not first else replace(
+            # the first frame, and the next one (its prediction has no motion yet: the first
+            # frame's pose, or a keyframe's), fitted longer
+            fcfg = cfg.filter if not (first or len(since) < 2) else replace(
                 cfg.filter, iterations=cfg.init_iterations, full_every=1)
             cv = constant_velocity(since[-2], since[-1]) if prior_used else None
             starts = [x_pred]
