@@ -446,9 +446,10 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 return register(model, x, cams, targets, cfg.register, reuse_wings=corr)
 
             first = not states
-            # the first frame, and the next one (its prediction has no motion yet: the first
-            # frame's pose, or a keyframe's), fitted longer
-            fcfg = cfg.filter if not (first or len(since) < 2) else replace(
+            # the first frame, and the one after a keyframe (its prediction has no motion),
+            # fitted longer
+            after_key = anchors is not None and done and done[-1] in anchors
+            fcfg = cfg.filter if not (first or after_key) else replace(
                 cfg.filter, iterations=cfg.init_iterations, full_every=1)
             cv = constant_velocity(since[-2], since[-1]) if prior_used else None
             starts = [x_pred]
