@@ -465,7 +465,7 @@ def test_a_start_the_masks_do_not_give_is_sought_later_and_tracked_back(tmp_path
     monkeypatch.setattr(T, "auto_initialize", folded_at_first)
     res = track_recording(rec, frames=range(0, 24), config=TrackConfig(auto_init=True))
     assert len(calls) == 3
-    assert list(res.frames) == list(range(24))
+    assert list(res.frames) == list(range(24)) and res.started_at == 10
     err = [body_turn_deg(res.state[i], truth[i]) for i in range(24)]
     assert max(err[:10]) < 8, err  # frames 0-9 tracked backwards from frame 10
     # and on from there (a fresh filter): within reach, and flagged where it drifts

@@ -295,6 +295,9 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
                         inputs=recording_checksums(rec.path))
     from .analysis import view_notes_lines
 
+    if result.started_at is not None:
+        click.echo(f"note: the masks gave no pose before frame {result.started_at}: tracked "
+                   f"from there, and backwards to frame {frames.start}", err=True)
     _echo_warnings(view_notes_lines(result.view_notes))
     return result, paths, seconds
 

@@ -89,7 +89,7 @@ class TrackConfig:
     # body at a take-off), the start is sought every ``auto_start_every`` frames, up to
     # ``auto_start_tries`` times, and the frames before it are tracked backwards
     auto_start_every: int = 5
-    auto_start_tries: int = 12
+    auto_start_tries: int = 30
     # between full registrations, search the body's edges again from the same model points
     # instead of re-rendering its occluding contour (15-25 % faster; mixed on hard cases)
     refine_by_search: bool = False
@@ -132,6 +132,9 @@ class TrackResult:
     found_again: list = field(default_factory=list)
     #: wing -> frames where the tracked wing was turned over about its span (wingflip.py)
     turned_over: dict = field(default_factory=dict)
+    #: the frame the automatic start found the fly at, when not the first (the frames
+    #: before it tracked backwards from it)
+    started_at: int | None = None
 
     @property
     def n(self) -> int:
@@ -335,7 +338,7 @@ def _track_both_ways(rec, frames: range, k0: int, x0, shape, prior, cfg, progres
     back = track_recording(rec, frames=range(k0, frames.start - 1, -1), prior=prior,
                            config=inner, shape=fwd.shape, initial=x0, progress=progress)
     rows.update({int(f): (back, i) for i, f in enumerate(back.frames) if f < k0})
-    return merge_results(fwd, rows, message=back.message)
+    return merge_results(fwd, rows, message=back.message, started_at=int(k0))
 
 
 def track_recording(rec: Recording, *, frames: range | None = None,

@@ -75,6 +75,8 @@ def write_track(result: TrackResult, out: str | Path, *, up=(0.0, 0.0, 1.0),
             f.attrs["view_notes"] = json.dumps(result.view_notes)
             f.attrs["keyframes"] = json.dumps([int(k) for k in result.keyframes])
             f.attrs["turned_over"] = json.dumps(result.turned_over)
+            if result.started_at is not None:
+                f.attrs["started_at"] = int(result.started_at)
             f.attrs["inputs_sha256"] = json.dumps(inputs or {})
             f.attrs["state_layout"] = "T(3) Qb(4) Qlw(4) Qrw(4), quaternions x y z w"
     if n:
