@@ -68,6 +68,7 @@ class TrackConfig:
     hypothesis_iterations: int = 2
     # also a short fit from the wings held where they were (see the tracker's loop)
     hold_wings: bool = True
+    hold_deg: float = 4.0  # when the prediction moves a wing more than this
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
@@ -463,7 +464,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 # carries them on overshoots
                 hold = x_pred.copy()
                 hold[7:15] = since[-1][7:15]
-                if wing_turn_deg(hold, x_pred) > cfg.hypothesis_deg:
+                if wing_turn_deg(hold, x_pred) > cfg.hold_deg:
                     starts.append(hold)
             if len(starts) > 1:
                 # a short fit from each, then the better one goes on (a slow drift does not
