@@ -189,3 +189,27 @@ def test_overlay_draws_the_model_on_the_fly(small_recording, tmp_path, capsys):
     assert code == 2 and "already exists" in err
     code, _, err = run(["overlay", str(tmp_path / "nothing")], capsys)
     assert code == 2 and err.count("\n") == 1 and "no track here" in err
+
+
+def test_track_can_keep_the_wings_rotation_as_fitted(small_recording, tmp_path, capsys,
+                                                     monkeypatch):
+    """--keep-turned-over: the whole-track turn-over (wingflip.py) is not run, and
+    track.h5 says which way the wings' rotation was left."""
+    import json
+
+    import h5py
+
+    import flytrack.track as T
+
+    calls = []
+    real = T.flip_result
+    monkeypatch.setattr(T, "flip_result", lambda r, cfg: calls.append(cfg.enabled) or real(r, cfg))
+    for flag, said in (([], "leading edge leads"), (["--keep-turned-over"], "as fitted")):
+        out = tmp_path / said.replace(" ", "_")
+        code, _, err = run(["track", str(small_recording), "-o", str(out), "--frames", "0:6",
+                            *flag], capsys)
+        assert code == 0, err
+        with h5py.File(out / "track.h5") as f:
+            assert json.loads(f.attrs["options"])["wing_rotation"] == said
+            assert json.loads(f.attrs["turned_over"]) == {} or not flag
+    assert calls == [True, False]

@@ -237,7 +237,8 @@ def _load_prior(prior_files, no_prior):
 
 
 def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, *,
-               auto_init=False, fit_shape=False, keyframes=None, progress=None):
+               auto_init=False, fit_shape=False, keyframes=None, progress=None,
+               keep_turned_over=False):
     """Track a recording into ``output``; return (result, paths, seconds).
 
     ``keyframes``: a keyframes.csv to anchor the track on (keyframes.py); ``progress``
@@ -255,7 +256,10 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
     frames = parse_frame_range(frame_spec, rec.n_frames, first=rec.first_frame)
     check_outputs(Path(output), OUTPUTS, overwrite=overwrite)
     prior = _load_prior(prior_files, no_prior)
-    config = TrackConfig(auto_init=auto_init, fit_shape=fit_shape)
+    from .wingflip import FlipConfig
+
+    config = TrackConfig(auto_init=auto_init, fit_shape=fit_shape,
+                         flip=FlipConfig(enabled=not keep_turned_over))
     kfs = None
     if keyframes is not None:
         from .errors import RecordingError
@@ -288,7 +292,8 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
     options = {"frames": f"{frames.start}:{frames.stop}", "prior": [str(p) for p in prior_files]
                or ("none" if no_prior else "default"),
                "init": "auto" if auto_init or rec.init_points is None else "init points",
-               "recording": str(rec.path.resolve())}
+               "recording": str(rec.path.resolve()),
+               "wing_rotation": "as fitted" if keep_turned_over else "leading edge leads"}
     if keyframes is not None:
         options["keyframes"] = str(Path(keyframes).resolve())
     paths = write_track(result, output, up=rec.up, options=options, overwrite=overwrite,
@@ -326,13 +331,17 @@ def _status_line(result) -> str:
 @click.option("--keyframes", type=click.Path(path_type=Path), default=None,
               help="keyframes.csv of poses set by hand (flytrack review): each is kept and "
                    "the track runs forward and backward from it.")
+@click.option("--keep-turned-over", is_flag=True,
+              help="Keep each wing's rotation about its span as fitted: do not turn over a "
+                   "wing whose trailing edge leads through mid-stroke.")
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
 def track(recording, output, frame_spec, prior_files, no_prior, auto_init, fit_shape,
-          keyframes, overwrite):
+          keyframes, keep_turned_over, overwrite):
     """Track the fly's body and wings in RECORDING."""
     result, paths, seconds = _run_track(recording, output, frame_spec, prior_files, no_prior,
                                         overwrite, auto_init=auto_init, fit_shape=fit_shape,
-                                        keyframes=keyframes)
+                                        keyframes=keyframes,
+                                        keep_turned_over=keep_turned_over)
     click.echo(f"tracked {result.n} frames in {seconds:.1f} s ({result.n / seconds:.1f} "
                f"frames/s): {_status_line(result)}")
     if result.message:

@@ -10,8 +10,8 @@ frame before the run (the tracker's body-rate bound over the time between, plus
 ``reach_margin_deg``, at most ``max_reach_deg``), and a pose found is taken only when it is
 judged ``ok`` and another search ``pair_gap`` frames later finds a body within
 ``agree_deg`` of it (or, close to the last ``ok`` frame, where the reach is at most
-``alone_reach_deg``, finds none). (A third search where the two disagree was tried: it took wrong poses
-more often than it found right ones, README.)
+``alone_reach_deg``, finds none). (A third search where the two disagree was tried: it
+took wrong poses more often than it found right ones, README.)
 
 From a pose taken, the fly is tracked forward (until it meets the earlier track again,
 agreeing, where that was ``ok``, or is lost again) and backward over the flagged run. Each

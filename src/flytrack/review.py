@@ -217,7 +217,8 @@ class ReviewSession:
                        prior, prior == "none", False,
                        auto_init=options.get("init") == "auto" and
                        self.rec.init_points is not None,
-                       keyframes=keyframes, progress=progress)
+                       keyframes=keyframes, progress=progress,
+                       keep_turned_over=options.get("wing_rotation") == "as fitted")
             shutil.copy2(keyframes, dest / "keyframes.csv")
             self.load(dest)
         except (FlytrackError, OSError) as exc:

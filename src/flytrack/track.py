@@ -45,9 +45,9 @@ from .recover import (
 )
 from .register import GROUP_INDEX, RegisterConfig, register, research
 from .repair import RepairConfig
-from .wingflip import FlipConfig, flip_result
 from .segment import SegmentConfig, make_segmenters
 from .shape_fit import fit_body_shape
+from .wingflip import FlipConfig, flip_result
 
 __all__ = ["STATUSES", "TrackConfig", "TrackResult", "track_recording"]
 
