@@ -156,3 +156,13 @@ def test_the_tracker_sets_right_a_wing_started_turned_over(tmp_path_factory):
     err = np.abs(mid_alpha(on.state[:, 7:11], "left_wing", at) - true_alpha)
     assert np.median(err) < 15
     assert len(on.turned_over["left_wing"]) > 24 and off.turned_over == {}
+
+
+def test_frames_without_a_pose_break_the_chain_and_stay_empty():
+    side = "right_wing"
+    q = flapping(side=side)
+    bad = q.copy()
+    bad[40:150] = turn_over(q[40:150])
+    bad[95:100] = np.nan
+    path = wing_flip_path(bad, side)
+    assert not path[95:100].any() and path[40:95].all() and path[100:150].all()

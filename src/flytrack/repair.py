@@ -24,7 +24,7 @@ the run, where there is one.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -116,8 +116,7 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
     if not cfg.enabled or result.n == 0:
         return result, []
     # the passes of the repair do not repair themselves
-    inner = replace(tcfg, repair=replace(cfg, enabled=False),
-                    flip=replace(tcfg.flip, enabled=False))  # the whole track, once
+    inner = tcfg.one_pass()
     last = int(result.frames[-1])
     rate = tcfg.max_body_rate_deg_s or 3.0e4  # deg/s: how fast a fly's body can turn
     model = registration_model(result.shape)
@@ -183,10 +182,10 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
 
         fwd = track_recording(rec, frames=range(a, last + 1), prior=prior, config=inner,
                               shape=result.shape, initial=xa, stop=rejoined,
-                              progress=progress)
+                              progress=progress, segmenters=segs)
         back = track_recording(rec, frames=range(a, s - 1, -1), prior=prior,
                                config=inner, shape=result.shape, initial=xa,
-                               progress=progress)
+                               progress=progress, segmenters=segs)
         # each pass as a whole, where it has fewer flagged parts than the track it would
         # replace: frame by frame, the best-looking of two would often be a wrong frame
         # that happens to look right

@@ -13,6 +13,7 @@ Frames are decoded ahead in threads while the tracker works. Every frame gets a 
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field, replace
 
@@ -101,6 +102,12 @@ class TrackConfig:
     # 2e4 deg/s); a fit that does was dragged by a wing: fitted again with the wings kept
     # from moving the body, and the body's turn bounded to this
     max_body_rate_deg_s: float | None = 3.0e4
+
+    def one_pass(self) -> TrackConfig:
+        """These options for one pass of a larger track (the repair's, the two ways from a
+        later start): no repair of its own, no turn-over, which the whole track gets once."""
+        return replace(self, repair=replace(self.repair, enabled=False),
+                       flip=replace(self.flip, enabled=False))
 
 
 @dataclass
@@ -306,38 +313,37 @@ def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine
     return update(model, x_pred, P_pred, correspond, alone, refine, x_start=start), lost, None
 
 
-def _auto_start(rec: Recording, frames: range, shape: FlyShape | None, cfg: TrackConfig
-                ) -> tuple[int, np.ndarray, FlyShape]:
+def _auto_start(rec: Recording, frames: range, shape: FlyShape | None, cfg: TrackConfig,
+                segs) -> tuple[int, np.ndarray, FlyShape]:
     """The first frame of ``frames`` (tried every ``auto_start_every``) whose pose the
-    masks alone give: (frame, state, shape); the first frame's error when none does."""
+    masks alone give (:func:`initial_state`): (frame, state, shape); the first frame's error
+    when none does. ``segs``: unused segmenters, copied here."""
     tries = list(frames[:: cfg.auto_start_every][: cfg.auto_start_tries])
     first_error = None
-    segs = make_segmenters(rec, cfg.segment)
-    for k, targets in segmented_frames(rec, tries, segs, cfg.register, read_workers=0):
+    for k, targets in segmented_frames(rec, tries, copy.deepcopy(segs), cfg.register,
+                                       read_workers=0):
         try:
-            found = auto_initialize(rec.cameras, targets, shape, filter_cfg=cfg.filter,
-                                    register_cfg=cfg.register)
+            x, shape_k = initial_state(rec, targets, shape, cfg)
         except RecordingError as exc:
             first_error = first_error or exc
             continue
-        return int(k), found.state, found.shape
-    raise RecordingError(f"{rec.path}: {first_error} (tried frames {tries[0]} to "
-                         f"{tries[-1]})")
+        return int(k), x, shape_k
+    raise RecordingError(f"{first_error} (tried frames {tries[0]} to {tries[-1]})")
 
 
-def _track_both_ways(rec, frames: range, k0: int, x0, shape, prior, cfg, progress
+def _track_both_ways(rec, frames: range, k0: int, x0, shape, prior, cfg, progress, segs
                      ) -> TrackResult:
     """``frames`` tracked forward from frame k0 (pose x0) and backward from it to the
     first, as one result (before the repair and the wings' turn-over)."""
-    inner = replace(cfg, repair=replace(cfg.repair, enabled=False),
-                    flip=replace(cfg.flip, enabled=False))
+    inner = cfg.one_pass()
     fwd = track_recording(rec, frames=range(k0, frames.stop), prior=prior, config=inner,
-                          shape=shape, initial=x0, progress=progress)
+                          shape=shape, initial=x0, progress=progress, segmenters=segs)
     rows = {int(f): (fwd, i) for i, f in enumerate(fwd.frames)}
     if fwd.message:  # a corrupt frame: what was tracked so far
         return fwd
     back = track_recording(rec, frames=range(k0, frames.start - 1, -1), prior=prior,
-                           config=inner, shape=fwd.shape, initial=x0, progress=progress)
+                           config=inner, shape=fwd.shape, initial=x0, progress=progress,
+                           segmenters=segs)
     rows.update({int(f): (back, i) for i, f in enumerate(back.frames) if f < k0})
     return merge_results(fwd, rows, message=back.message, started_at=int(k0))
 
@@ -346,8 +352,11 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                     prior: MotionDatabase | None = None, config: TrackConfig | None = None,
                     shape: FlyShape | None = None, initial: np.ndarray | None = None,
                     anchors: dict[int, np.ndarray] | None = None,
-                    stop=None, progress=None) -> TrackResult:
+                    stop=None, progress=None, segmenters=None) -> TrackResult:
     """Track a recording; ``initial`` (15,) overrides the init points when given.
+
+    ``segmenters``: unused segmenters of the recording (segment.make_segmenters) to start
+    from, copied (their backgrounds not estimated again); made here when not given.
 
     ``anchors`` (frame -> state): frames whose pose is given (a user's keyframes): the pose
     is kept as given, not fitted, and the filter goes on from it. ``frames`` may run
@@ -360,15 +369,17 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     cfg = config or TrackConfig()
     frames = frames if frames is not None else range(rec.first_frame, rec.n_frames)
     forward = getattr(frames, "step", 1) > 0
+    pristine = segmenters if segmenters is not None else make_segmenters(rec, cfg.segment)
     if (initial is None and not anchors and forward and len(frames) > 1
             and (rec.init_points is None or cfg.auto_init)):
-        k0, initial, shape = _auto_start(rec, frames, shape, cfg)
+        k0, initial, shape = _auto_start(rec, frames, shape, cfg, pristine)
         if k0 != frames[0]:
-            result = _track_both_ways(rec, frames, k0, initial, shape, prior, cfg, progress)
+            result = _track_both_ways(rec, frames, k0, initial, shape, prior, cfg, progress,
+                                      pristine)
             return _finish(rec, result, frames, prior, cfg, progress)
     if prior is not None:
         prior.reset()
-    segs = make_segmenters(rec, cfg.segment)
+    segs = copy.deepcopy(pristine)
     cams = rec.cameras
     n_cam = len(cams)
     dt = 1.0 / rec.fps

@@ -28,12 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .kinematics import angle_of_attack
-from .model import WING_SIDES
+from .kinematics import angle_of_attack, wing_vectors
+from .model import WING_SIDES, WING_SLICES
 
 __all__ = ["FlipConfig", "flip_result", "resolve_wing_flips", "turn_over", "wing_flip_path"]
 
-_WING_SLICES = {"left_wing": slice(7, 11), "right_wing": slice(11, 15)}
 _HALF_TURN = Rotation.from_rotvec([0.0, np.pi, 0.0])  # about the wing frame's span (y)
 
 
@@ -66,8 +65,6 @@ def turn_over(q: np.ndarray) -> np.ndarray:
 
 def _frame_weights(qw: np.ndarray, side: str, cfg: FlipConfig) -> np.ndarray:
     """How much each frame's direction of motion tells (0 at reversals .. 1 mid-stroke)."""
-    from .kinematics import wing_vectors
-
     n = len(qw)
     ok = np.all(np.isfinite(qw), axis=1)
     u = np.full((n, 3), np.nan)
@@ -135,14 +132,15 @@ def wing_flip_path(qw: np.ndarray, side: str, cfg: FlipConfig | None = None,
     a = np.where(fin, alpha, 90.0)
     bad = 0.5 * (1.0 + np.tanh((a - 90.0) / (cfg.soft_deg / 2.2)))  # > 90: leading edge trails
     emit = np.column_stack([w * bad, w * (1.0 - bad)])
-    flipped = turn_over(np.where(np.isfinite(qw), qw, 0.0) + 0.0)
-    flipped[~np.all(np.isfinite(qw), axis=1)] = np.nan
+    flipped = np.full_like(qw, np.nan)
+    ok = np.all(np.isfinite(qw), axis=1)
+    flipped[ok] = turn_over(qw[ok])
     prev, nxt = qw[:-1], qw[1:]
     prev_f, nxt_f = flipped[:-1], flipped[1:]
     trans = np.stack([np.stack([_turns(prev, nxt), _turns(prev, nxt_f)], -1),
                       np.stack([_turns(prev_f, nxt), _turns(prev_f, nxt_f)], -1)], 1)
     trans = np.where(np.isfinite(trans), trans, 0.0) * cfg.turn_cost  # a gap: no cost
-    return _viterbi(emit, trans, pinned).astype(bool)
+    return _viterbi(emit, trans, pinned).astype(bool) & ok  # nothing to turn without a pose
 
 
 def resolve_wing_flips(states: np.ndarray, cfg: FlipConfig | None = None,
@@ -154,7 +152,7 @@ def resolve_wing_flips(states: np.ndarray, cfg: FlipConfig | None = None,
     states = np.array(states, float, copy=True)
     changed = {}
     for side in WING_SIDES:
-        sl = _WING_SLICES[side]
+        sl = WING_SLICES[side]
         path = wing_flip_path(states[:, sl], side, cfg, pinned, mute)
         if path.any():
             states[path, sl] = turn_over(states[path, sl])
