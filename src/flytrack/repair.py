@@ -102,10 +102,11 @@ def _search(rec, frames, model, segs, track_cfg, near=None, near_deg=180.0):
     return out
 
 
-def repair_track(rec, result, *, prior=None, config=None, progress=None):
+def repair_track(rec, result, *, prior=None, config=None, progress=None, segmenters=None):
     """The result with its flagged runs searched and tracked again (see the module).
 
     Returns the repaired result and the frames where the fly was found again.
+    ``segmenters``: the recording's unused segmenters (made here when not given).
     """
     from .init import registration_model
     from .segment import make_segmenters
@@ -120,7 +121,7 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None):
     last = int(result.frames[-1])
     rate = tcfg.max_body_rate_deg_s or 3.0e4  # deg/s: how fast a fly's body can turn
     model = registration_model(result.shape)
-    segs = make_segmenters(rec, tcfg.segment)
+    segs = segmenters if segmenters is not None else make_segmenters(rec, tcfg.segment)
     found_at: list[int] = []
     tried: set[int] = set()
     searches = 0

@@ -67,9 +67,9 @@ class TrackConfig:
     init_refit_iterations: int = 8
     hypothesis_deg: float = 4.0
     hypothesis_iterations: int = 2
-    # also a short fit from the wings held where they were (see the tracker's loop)
-    hold_wings: bool = True
-    hold_deg: float = 4.0  # when the prediction moves a wing more than this
+    # also a short fit from the wings held where they were, when the prediction moves a
+    # wing more than this (deg; None: never; see the tracker's loop)
+    hold_deg: float | None = 4.0
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
@@ -376,7 +376,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
         if k0 != frames[0]:
             result = _track_both_ways(rec, frames, k0, initial, shape, prior, cfg, progress,
                                       pristine)
-            return _finish(rec, result, frames, prior, cfg, progress)
+            return _finish(rec, result, frames, prior, cfg, progress, pristine)
     if prior is not None:
         prior.reset()
     segs = copy.deepcopy(pristine)
@@ -470,7 +470,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             starts = [x_pred]
             if cv is not None and wing_turn_deg(cv, x_pred) > cfg.hypothesis_deg:
                 starts.append(cv)  # the database and constant velocity disagree
-            if cfg.hold_wings and not first and since:
+            if cfg.hold_deg is not None and not first:
                 # the wings where they were: at a stroke reversal, where a prediction that
                 # carries them on overshoots
                 hold = x_pred.copy()
@@ -548,10 +548,10 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     )
     if anchors:  # keyframes.py repairs and turns over once all its passes are in
         return result
-    return _finish(rec, result, frames, prior, cfg, progress)
+    return _finish(rec, result, frames, prior, cfg, progress, pristine)
 
 
-def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress
+def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress, segs
             ) -> TrackResult:
     """A forward track's flagged runs repaired (repair.py) and its wings' turn-over about
     the span resolved (wingflip.py)."""
@@ -560,7 +560,8 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress
     if cfg.repair.enabled and not result.message and result.n > 1:
         from .repair import repair_track
 
-        result, found = repair_track(rec, result, prior=prior, config=cfg, progress=progress)
+        result, found = repair_track(rec, result, prior=prior, config=cfg, progress=progress,
+                                     segmenters=segs)
         result.found_again = found
     return flip_result(result, cfg.flip)
 
