@@ -2,6 +2,7 @@
 
 Run: python benchmarks/real_flights.py FLIGHTS [--seeds 1 2] [--init clicks auto]
                                               [--flights exp099 ...] [--views 0,1]
+                                              [--prior default|others]
 
 FLIGHTS is a folder of real flights, one sub-folder each with ``motion.csv`` (the columns
 of pose.csv, in flytrack's conventions) and ``calibration.csv`` (DLT, 11 rows, one column
@@ -17,7 +18,10 @@ deviation) of any frame, the frames that are wrong (a wing's stroke or deviation
 30 deg off or the body roll more than 20 deg off) among the frames where the fly is in at
 least two views, how many of the wrong ones are flagged (status not ``ok``), frames/s and
 the statuses, and the model/foreground overlap (IoU, mean over views and frames).
-``--views 0,1`` keeps only those cameras (two-camera rigs).
+``--views 0,1`` keeps only those cameras (two-camera rigs). ``--prior others`` predicts
+with a database of real motion instead of the shipped one (the generator's): each flight
+is tracked with the other flights of FLIGHTS as its database (leave one out), as a lab
+passes its own digitized flights with ``flytrack track --prior``.
 
 The original MATLAB tracker, on the real videos of these flights, agreed with manual
 digitizing to about 5 deg (body axis, wing span) and 8 deg (wing leading edge), median.
@@ -37,7 +41,7 @@ import numpy as np
 from flytrack.errors import FlytrackError
 from flytrack.evaluate import flag_line, flag_scores, frame_errors, read_kinematics
 from flytrack.io import load_recording
-from flytrack.prior import default_database
+from flytrack.prior import MotionDatabase, default_database, read_pose_csv
 from flytrack.synth import SynthConfig, synthesize
 from flytrack.track import TrackConfig, track_recording
 from flytrack.track_output import write_track
@@ -136,6 +140,8 @@ def main() -> None:
     ap.add_argument("--init", nargs="+", default=["clicks", "auto"], choices=["clicks", "auto"])
     ap.add_argument("--flights", nargs="+", default=None, help="names of sub-folders")
     ap.add_argument("--views", default=None, help="keep these cameras, e.g. 0,1")
+    ap.add_argument("--prior", choices=["default", "others"], default="default",
+                    help="the shipped database, or the other flights of FOLDER")
     args = ap.parse_args()
     flights = sorted(p for p in args.folder.iterdir() if (p / "motion.csv").exists())
     if args.flights:
@@ -143,9 +149,18 @@ def main() -> None:
     if not flights:
         raise SystemExit(f"{args.folder}: no sub-folder with motion.csv")
     views = None if args.views is None else [int(v) for v in args.views.split(",")]
-    prior = default_database()
+    every = sorted(p for p in args.folder.iterdir() if (p / "motion.csv").exists())
+    if args.prior == "others" and len(every) < 2:
+        raise SystemExit(f"{args.folder}: --prior others needs at least two flights")
+
+    def prior_for(flight: Path) -> MotionDatabase:
+        if args.prior == "default":
+            return default_database()
+        return MotionDatabase([read_pose_csv(p / "motion.csv") for p in every if p != flight])
+
     print(f"real flights: {[p.name for p in flights]}, seeds {args.seeds}, an unlike fly, "
-          f"{'all cameras' if views is None else f'cameras {views}'}")
+          f"{'all cameras' if views is None else f'cameras {views}'}, prior: "
+          f"{'shipped database' if args.prior == 'default' else 'the other flights'}")
     print("r.m.s. raw / bias-removed: position % BL, angles deg; AoA mid-stroke; "
           "wrong = wing > 30 or roll > 20 deg off (fly in >= 2 views), flagged = status not ok")
     head = (f"{'flight':8s} {'seed':>4s} {'init':6s} "
@@ -157,7 +172,7 @@ def main() -> None:
         for flight in flights:
             for init in args.init:
                 for seed in args.seeds:
-                    r = run(flight, seed, init, prior, Path(tmp), views)
+                    r = run(flight, seed, init, prior_for(flight), Path(tmp), views)
                     if "failed" in r:
                         print(f"{flight.name:8s} {seed:4d} {init:6s} initialization failed: "
                               f"{r['failed']}", flush=True)
