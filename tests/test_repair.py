@@ -11,8 +11,8 @@ from flytrack.io import load_recording
 from flytrack.kinematics import wing_angles, wing_quaternion
 from flytrack.prior import read_pose_csv
 from flytrack.quality import PART_STATUS_COLUMNS
-from flytrack.repair import RepairConfig, repair_track
-from flytrack.track import TrackConfig, track_recording
+from flytrack.repair import RepairConfig, lost_run_stop, repair_track
+from flytrack.track import TrackConfig, merge_results, track_recording
 
 from helpers import model_fly_recording
 
@@ -32,13 +32,15 @@ def _wing_errors(state, truth):
     return np.max(out, axis=0)
 
 
-def test_a_lost_run_is_found_again_and_tracked_from_both_sides(flight):
+@pytest.fixture(scope="module")
+def lost_track(flight):
+    """A good track of frames 0-19, then lost from frame 8 on: the left wing turned away
+    and flagged."""
     rec = load_recording(flight)
     truth = read_pose_csv(flight / "truth.csv")
     off = TrackConfig(repair=RepairConfig(enabled=False))
     good = track_recording(rec, frames=range(0, 20), config=off)
     assert _wing_errors(good.state, truth[good.frames]).max() < 15
-    # the same track, lost from frame 8 on: the left wing turned away and flagged
     lost = replace(good, state=good.state.copy(), status=list(good.status),
                    part_status={c: list(v) for c, v in good.part_status.items()})
     a = wing_angles(lost.state[8:, 7:11], "left_wing")
@@ -48,6 +50,13 @@ def test_a_lost_run_is_found_again_and_tracked_from_both_sides(flight):
         lost.status[i] = "poor_fit"
         lost.part_status["left_wing_status"][i] = "poor_fit"
     assert _wing_errors(lost.state[8:], truth[lost.frames[8:]]).min() > 60
+    return lost
+
+
+def test_a_lost_run_is_found_again_and_tracked_from_both_sides(flight, lost_track):
+    rec = load_recording(flight)
+    truth = read_pose_csv(flight / "truth.csv")
+    lost = lost_track
     fixed, found = repair_track(rec, lost, config=TrackConfig())
     assert found and 8 <= found[0] < 20
     err = _wing_errors(fixed.state, truth[fixed.frames])
@@ -65,3 +74,54 @@ def test_nothing_to_repair_costs_nothing(flight):
     res = track_recording(rec, frames=range(0, 10))
     assert res.found_again == []
     assert all(s == "ok" for s in res.status)
+
+
+def test_a_pass_stopped_where_the_fly_was_lost_is_tracked_to_the_end(flight, lost_track):
+    # the first pass stops once the fly is lost (stop_after): frames 0-15 only
+    rec = load_recording(flight)
+    truth = read_pose_csv(flight / "truth.csv")
+    short = merge_results(lost_track, {int(f): (lost_track, i)
+                                       for i, f in enumerate(lost_track.frames) if f <= 15})
+    assert short.frames[-1] == 15
+    fixed, found = repair_track(rec, short, config=TrackConfig(), until=19)
+    assert list(fixed.frames) == list(range(20))
+    assert found and 8 <= found[0] <= 15
+    err = _wing_errors(fixed.state, truth[fixed.frames])
+    assert err[found[0]:].max() < 15, err.round(1)
+    # with no run searched (none as long as min_span), the frames after the pass are still
+    # tracked, on from its end, in passes that stop where the fly is lost while searches
+    # are left
+    for stop_after in (None, 2):
+        tracked, _ = repair_track(rec, short, config=TrackConfig(
+            repair=RepairConfig(min_span=100, stop_after=stop_after)), until=19)
+        assert list(tracked.frames) == list(range(20))
+        assert np.all(np.isfinite(tracked.state))
+
+
+def test_lost_run_stop_counts_flagged_frames_in_a_row():
+    stop = lost_run_stop(3)
+    seq = ["ok", "poor_fit", "poor_fit", "ok", "poor_fit", "predicted", "poor_fit", "ok"]
+    assert [stop(k, None, s) for k, s in enumerate(seq)] == [False] * 6 + [True, False]
+
+
+def test_the_first_pass_stops_where_the_fly_is_lost(flight, monkeypatch):
+    # the tracker's own first pass ends once stop_after frames in a row are flagged, and
+    # the repair (given the last frame) tracks the rest
+    import flytrack.repair as repair
+
+    seen = {}
+
+    def spy(rec, result, **kw):
+        seen["frames"], seen["until"] = list(result.frames), kw.get("until")
+        return result, []
+
+    monkeypatch.setattr(repair, "repair_track", spy)
+    monkeypatch.setattr(repair, "lost_run_stop", lambda n: (lambda k, x, status: k >= 5))
+    import flytrack.track as track
+
+    monkeypatch.setattr(track, "lost_run_stop", repair.lost_run_stop)
+    on = TrackConfig(repair=RepairConfig(stop_after=30))
+    track_recording(load_recording(flight), frames=range(0, 12), config=on)
+    assert seen == {"frames": list(range(6)), "until": 11}
+    track_recording(load_recording(flight), frames=range(0, 12))  # off by default
+    assert seen == {"frames": list(range(12)), "until": 11}

@@ -31,7 +31,7 @@ import numpy as np
 from .errors import RecordingError
 from .model import body_turn_deg, wing_turn_deg
 
-__all__ = ["RepairConfig", "repair_track"]
+__all__ = ["RepairConfig", "lost_run_stop", "repair_track"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +55,36 @@ class RepairConfig:
     rejoin_deg: float = 10.0
     #: a forward pass from a pose found ends once this many frames in a row are flagged
     lost_again: int = 8
+    #: the first forward pass ends once this many frames in a row are flagged, and the
+    #: repair searches from there and tracks on (None, the default: a lost fly is tracked
+    #: to the end first). 30 made the default take-off twice as fast with the same poses,
+    #: but two-camera flights lost more frames (README): off until that is understood
+    stop_after: int | None = None
+
+
+def lost_run_stop(n: int):
+    """A ``stop`` for track_recording: True once ``n`` frames in a row are not ``ok``."""
+    run = [0]
+
+    def stop(k, x, status) -> bool:
+        run[0] = run[0] + 1 if status != "ok" else 0
+        return run[0] >= n
+
+    return stop
+
+
+def _lead(result, h: int = 8):
+    """The last frames of a result, in a row (at most ``h``), its last covariance and how
+    many frames at its end were predicted, not fitted: for a pass that goes on from it."""
+    f = np.asarray(result.frames[-h:])
+    n = 1
+    while n < len(f) and f[-n - 1] == f[-n] - 1:
+        n += 1
+    unfitted = 0
+    while (unfitted < result.n
+           and result.status[result.n - 1 - unfitted] in ("predicted", "lost")):
+        unfitted += 1
+    return result.state[-n:], result.covariance[-1], unfitted
 
 
 def _flagged_spans(result, min_span: int) -> list[tuple[int, int]]:
@@ -102,11 +132,14 @@ def _search(rec, frames, model, segs, track_cfg, near=None, near_deg=180.0):
     return out
 
 
-def repair_track(rec, result, *, prior=None, config=None, progress=None, segmenters=None):
+def repair_track(rec, result, *, prior=None, config=None, progress=None, segmenters=None,
+                 until: int | None = None):
     """The result with its flagged runs searched and tracked again (see the module).
 
     Returns the repaired result and the frames where the fly was found again.
     ``segmenters``: the recording's unused segmenters (made here when not given).
+    ``until``: the last frame to track, when the result's forward pass stopped before it
+    (``stop_after``): the frames after are tracked here.
     """
     from .init import registration_model
     from .segment import make_segmenters
@@ -118,7 +151,7 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
         return result, []
     # the passes of the repair do not repair themselves
     inner = tcfg.one_pass()
-    last = int(result.frames[-1])
+    last = int(result.frames[-1]) if until is None else max(int(until), int(result.frames[-1]))
     rate = tcfg.max_body_rate_deg_s or 3.0e4  # deg/s: how fast a fly's body can turn
     model = registration_model(result.shape)
     segs = segmenters if segmenters is not None else make_segmenters(rec, tcfg.segment)
@@ -127,10 +160,27 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
     searches = 0
     handled: set[tuple[int, int]] = set()
     budget = max(12, int(np.ceil(cfg.searches_per_100 * result.n / 100.0)))
-    while searches < budget:
+    while True:
         spans = [s for s in _flagged_spans(result, cfg.min_span) if s not in handled]
-        if not spans:
-            break
+        if not spans or searches >= budget:
+            # the frames after a pass that stopped where the fly was lost: tracked on from
+            # its last frame (until lost again while searches are left, then to the end)
+            end = int(result.frames[-1])
+            if end >= last:
+                break
+            stop = (lost_run_stop(cfg.stop_after)
+                    if searches < budget and cfg.stop_after else None)
+            tail = track_recording(rec, frames=range(end + 1, last + 1), prior=prior,
+                                   config=inner, shape=result.shape, lead=_lead(result),
+                                   stop=stop, progress=progress, segmenters=segs)
+            if not tail.n:
+                break
+            rows = {int(f): (result, i) for i, f in enumerate(result.frames)}
+            rows.update({int(f): (tail, i) for i, f in enumerate(tail.frames)})
+            result = merge_results(result, rows, message=tail.message)
+            if tail.message:  # a corrupt frame: what was tracked so far
+                break
+            continue
         s, e = spans[0]
         handled.add((s, e))
         before = [i for i, f in enumerate(result.frames) if f < s and result.status[i] == "ok"]
@@ -165,12 +215,11 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
         found_at.append(a)
         old = {int(f): i for i, f in enumerate(result.frames)}
         rows = {f: (result, i) for f, i in old.items()}
-        runs = {"agree": 0, "flagged": 0}
+        runs = {"agree": 0}
+        lost = lost_run_stop(cfg.lost_again)
 
-        def rejoined(k, x, status, old=old, runs=runs, before=result):
-            # lost again: the next search takes it from here
-            runs["flagged"] = runs["flagged"] + 1 if status != "ok" else 0
-            if runs["flagged"] >= cfg.lost_again:
+        def rejoined(k, x, status, old=old, runs=runs, before=result, lost=lost):
+            if lost(k, x, status):  # lost again: the next search takes it from here
                 return True
             i = old.get(int(k))
             if i is None or before.status[i] != "ok":

@@ -45,7 +45,7 @@ from .recover import (
     wing_hypotheses,
 )
 from .register import GROUP_INDEX, RegisterConfig, register, research
-from .repair import RepairConfig
+from .repair import RepairConfig, lost_run_stop
 from .segment import SegmentConfig, make_segmenters
 from .shape_fit import fit_body_shape
 from .wingflip import FlipConfig, flip_result
@@ -352,8 +352,13 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                     prior: MotionDatabase | None = None, config: TrackConfig | None = None,
                     shape: FlyShape | None = None, initial: np.ndarray | None = None,
                     anchors: dict[int, np.ndarray] | None = None,
-                    stop=None, progress=None, segmenters=None) -> TrackResult:
+                    stop=None, progress=None, segmenters=None,
+                    lead: tuple | None = None) -> TrackResult:
     """Track a recording; ``initial`` (15,) overrides the init points when given.
+
+    ``lead`` (states (h, 15), covariance (15, 15), frames predicted in a row at its end):
+    the tracked frames just before the first, for a pass that goes on from them (their
+    motion predicts the first frame); not part of the result.
 
     ``segmenters``: unused segmenters of the recording (segment.make_segmenters) to start
     from, copied (their backgrounds not estimated again); made here when not given.
@@ -377,6 +382,10 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             result = _track_both_ways(rec, frames, k0, initial, shape, prior, cfg, progress,
                                       pristine)
             return _finish(rec, result, frames, prior, cfg, progress, pristine)
+    if (stop is None and forward and not anchors and cfg.repair.enabled
+            and cfg.repair.stop_after):
+        # a lost fly is not tracked on: the repair searches for it from there (_finish)
+        stop = lost_run_stop(cfg.repair.stop_after)
     if prior is not None:
         prior.reset()
     segs = copy.deepcopy(pristine)
@@ -392,7 +401,13 @@ def track_recording(rec: Recording, *, frames: range | None = None,
               "segment": 0.0}
     model = None
     P = None
-    run_predicted = 0
+    if lead is not None:
+        states = [np.asarray(x, float) for x in lead[0]]
+        P = np.asarray(lead[1], float)
+        shape = shape or FlyShape()
+        model = registration_model(shape)
+    n_lead = len(states)
+    run_predicted = 0 if lead is None else int(lead[2])
     hist_start = 0  # states from here on are the motion the prediction extrapolates
     message = ""
     done = []
@@ -539,7 +554,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     status = flags.pop("status")
     result = TrackResult(
         frames=np.asarray(done, int), fps=rec.fps,
-        state=np.asarray(states).reshape(-1, 15), covariance=np.asarray(covs).reshape(-1, 15, 15),
+        state=np.asarray(states[n_lead:]).reshape(-1, 15),
+        covariance=np.asarray(covs).reshape(-1, 15, 15),
         residual_px=np.asarray(res, float), correspondences=np.asarray(ncorr).reshape(-1, n_cam),
         iou=np.asarray(ious).reshape(-1, n_cam), status=status, iterations=np.asarray(iters),
         used_prior=np.asarray(used, bool), shape=shape if shape is not None else FlyShape(),
@@ -561,7 +577,7 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
         from .repair import repair_track
 
         result, found = repair_track(rec, result, prior=prior, config=cfg, progress=progress,
-                                     segmenters=segs)
+                                     segmenters=segs, until=frames[-1])
         result.found_again = found
     return flip_result(result, cfg.flip)
 
