@@ -59,6 +59,9 @@ def test_a_lost_run_is_found_again_and_tracked_from_both_sides(flight, lost_trac
     lost = lost_track
     fixed, found = repair_track(rec, lost, config=TrackConfig())
     assert found and 8 <= found[0] < 20
+    # the repair's time is the track's too: its searches, and its passes' stages added
+    assert fixed.timing["repair searches"] > 0
+    assert fixed.timing["register+update"] > lost.timing["register+update"]
     err = _wing_errors(fixed.state, truth[fixed.frames])
     assert err[found[0]:].max() < 15, err.round(1)
     assert err[:8].max() < 15  # the frames before the loss are kept
@@ -120,8 +123,8 @@ def test_the_first_pass_stops_where_the_fly_is_lost(flight, monkeypatch):
     import flytrack.track as track
 
     monkeypatch.setattr(track, "lost_run_stop", repair.lost_run_stop)
-    on = TrackConfig(repair=RepairConfig(stop_after=30))
-    track_recording(load_recording(flight), frames=range(0, 12), config=on)
+    track_recording(load_recording(flight), frames=range(0, 12))
     assert seen == {"frames": list(range(6)), "until": 11}
-    track_recording(load_recording(flight), frames=range(0, 12))  # off by default
+    off = TrackConfig(repair=RepairConfig(stop_after=None))
+    track_recording(load_recording(flight), frames=range(0, 12), config=off)
     assert seen == {"frames": list(range(12)), "until": 11}

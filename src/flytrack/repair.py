@@ -19,12 +19,17 @@ pass replaces the frames it covers when it has fewer flagged parts than they hav
 by frame, the better-looking of two would often be a wrong frame that happens to look
 right); the backward one only when it arrives at the body of the last ``ok`` frame before
 the run, where there is one.
+
+A lost fly is not tracked on to the end first: the tracker's forward pass stops once
+``stop_after`` frames in a row are flagged, and the frames after it are tracked here, from
+a pose found or, where none is, on from the pass's last frames (their motion carried on).
 """
 
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -56,10 +61,9 @@ class RepairConfig:
     #: a forward pass from a pose found ends once this many frames in a row are flagged
     lost_again: int = 8
     #: the first forward pass ends once this many frames in a row are flagged, and the
-    #: repair searches from there and tracks on (None, the default: a lost fly is tracked
-    #: to the end first). 30 made the default take-off twice as fast with the same poses,
-    #: but two-camera flights lost more frames (README): off until that is understood
-    stop_after: int | None = None
+    #: repair searches from there and tracks on (None: a lost fly is tracked to the end
+    #: first; the repair's passes replace those frames anyway, at the cost of tracking it)
+    stop_after: int | None = 30
 
 
 def lost_run_stop(n: int):
@@ -159,7 +163,16 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
     tried: set[int] = set()
     searches = 0
     handled: set[tuple[int, int]] = set()
-    budget = max(12, int(np.ceil(cfg.searches_per_100 * result.n / 100.0)))
+    # per frame to track (a first pass stopped where the fly was lost has fewer)
+    span = last - int(result.frames[0]) + 1
+    budget = max(12, int(np.ceil(cfg.searches_per_100 * max(result.n, span) / 100.0)))
+    timing = dict(result.timing)  # the first pass's, and the repair's own added to it
+    timing["repair searches"] = 0.0
+
+    def spent(part):
+        for k, v in part.timing.items():
+            timing[k] = timing.get(k, 0.0) + v
+        return part
     while True:
         spans = [s for s in _flagged_spans(result, cfg.min_span) if s not in handled]
         if not spans or searches >= budget:
@@ -170,9 +183,9 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
                 break
             stop = (lost_run_stop(cfg.stop_after)
                     if searches < budget and cfg.stop_after else None)
-            tail = track_recording(rec, frames=range(end + 1, last + 1), prior=prior,
-                                   config=inner, shape=result.shape, lead=_lead(result),
-                                   stop=stop, progress=progress, segmenters=segs)
+            tail = spent(track_recording(rec, frames=range(end + 1, last + 1), prior=prior,
+                                         config=inner, shape=result.shape, lead=_lead(result),
+                                         stop=stop, progress=progress, segmenters=segs))
             if not tail.n:
                 break
             rows = {int(f): (result, i) for i, f in enumerate(result.frames)}
@@ -198,7 +211,9 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
             reach = 180.0 if last_ok is None else min(
                 rate * (a - last_ok[0]) / rec.fps + cfg.reach_margin_deg, cfg.max_reach_deg)
             near = None if last_ok is None else last_ok[1]
+            t0 = time.perf_counter()
             got = _search(rec, [a, b], model, segs, inner, near, reach)
+            timing["repair searches"] += time.perf_counter() - t0
 
             xa, xb = got.get(a), got.get(b)
             if xa is None or (xb is not None and body_turn_deg(xa, xb) > cfg.agree_deg):
@@ -230,12 +245,12 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
             runs["agree"] = runs["agree"] + 1 if close else 0
             return runs["agree"] >= cfg.rejoin_frames
 
-        fwd = track_recording(rec, frames=range(a, last + 1), prior=prior, config=inner,
-                              shape=result.shape, initial=xa, stop=rejoined,
-                              progress=progress, segmenters=segs)
-        back = track_recording(rec, frames=range(a, s - 1, -1), prior=prior,
-                               config=inner, shape=result.shape, initial=xa,
-                               progress=progress, segmenters=segs)
+        fwd = spent(track_recording(rec, frames=range(a, last + 1), prior=prior,
+                                    config=inner, shape=result.shape, initial=xa,
+                                    stop=rejoined, progress=progress, segmenters=segs))
+        back = spent(track_recording(rec, frames=range(a, s - 1, -1), prior=prior,
+                                     config=inner, shape=result.shape, initial=xa,
+                                     progress=progress, segmenters=segs))
         # each pass as a whole, where it has fewer flagged parts than the track it would
         # replace: frame by frame, the best-looking of two would often be a wrong frame
         # that happens to look right
@@ -257,4 +272,4 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
             result = merge_results(result, rows)
         else:
             found_at.pop()
-    return result, found_at
+    return replace(result, timing=timing), found_at
