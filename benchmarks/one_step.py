@@ -32,10 +32,9 @@ from flytrack.pipeline import segmented_frames
 from flytrack.prior import constant_velocity, default_database, read_pose_csv
 from flytrack.register import register
 from flytrack.segment import make_segmenters
-from flytrack.synth import SynthConfig, synthesize
+from flytrack.synth import synthesize
 from flytrack.track import TrackConfig, _initial_covariance
-
-LENGTHS = {"exp099": (2.46, 2.25), "exp102": (2.42, 2.33), "exp035": (2.77, 2.29)}
+from real_flights import flight_config, flight_folders
 
 
 def _wrap(a):
@@ -99,24 +98,15 @@ def main() -> None:
     ap.add_argument("--step", type=int, default=2, help="every this many frames")
     ap.add_argument("--flights", nargs="+", default=None, help="names of sub-folders")
     args = ap.parse_args()
-    flights = sorted(p for p in args.folder.iterdir() if (p / "motion.csv").exists())
-    if args.flights:
-        flights = [p for p in flights if p.name in args.flights]
-    if not flights:
-        raise SystemExit(f"{args.folder}: no sub-folder with a motion.csv")
+    flights = flight_folders(args.folder, args.flights)
     cfg = TrackConfig()
     print("| flight | prediction | frames | predicted stroke | predicted psi | psi > 30 | "
           "updated stroke | updated deviation | updated psi | psi > 30 | body after |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for flight in flights:
-            body, wing = LENGTHS.get(flight.name, (None, None))
             rec_dir = Path(tmp) / flight.name
-            synthesize(rec_dir, SynthConfig(motion=str(flight / "motion.csv"),
-                                            calibration=str(flight / "calibration.csv"),
-                                            image_size=(512, 512), up=(0.0, 0.0, -1.0),
-                                            body_length=body, wing_length=wing,
-                                            seed=args.seed, masks=False), overwrite=True)
+            synthesize(rec_dir, flight_config(flight, args.seed, masks=False), overwrite=True)
             for name, a in one_step(rec_dir, args.step, cfg).items():
                 if not len(a):
                     continue

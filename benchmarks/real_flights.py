@@ -52,6 +52,29 @@ QUANTITIES = ("position", "roll", "pitch", "yaw", "stroke", "deviation", "aoa")
 LIMITS = {"position": 3, "roll": 5, "pitch": 3, "yaw": 3, "stroke": 3, "deviation": 3, "aoa": 10}
 
 
+def flight_folders(folder: Path, names=None) -> list[Path]:
+    """The sub-folders of ``folder`` that hold a flight (``motion.csv``), only those named
+    ``names`` when given; exits with a message when there is none."""
+    flights = sorted(p for p in folder.iterdir() if (p / "motion.csv").exists())
+    if names:
+        flights = [p for p in flights if p.name in names]
+    if not flights:
+        raise SystemExit(f"{folder}: no sub-folder with motion.csv"
+                         + (f" named {' or '.join(names)}" if names else ""))
+    return flights
+
+
+def flight_config(flight: Path, seed: int, calibration: Path | None = None,
+                  **options) -> SynthConfig:
+    """The synthetic recording of a real flight: its motion through its calibration (or
+    ``calibration``), 512 x 512, drawn as an unlike fly of its body and wing lengths."""
+    body, wing = LENGTHS.get(flight.name, (None, None))
+    return SynthConfig(motion=str(flight / "motion.csv"),
+                       calibration=str(calibration or flight / "calibration.csv"),
+                       image_size=(512, 512), up=(0.0, 0.0, -1.0), body_length=body,
+                       wing_length=wing, seed=seed, **options)
+
+
 def _rms(x: np.ndarray) -> float:
     x = x[np.isfinite(x)]
     return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
@@ -104,17 +127,13 @@ def score(track_dir: Path, rec_dir: Path, body_length: float) -> dict:
 
 
 def run(flight: Path, seed: int, init: str, prior, tmp: Path, views) -> dict:
-    body, wing = LENGTHS.get(flight.name, (None, None))
     rec_dir = tmp / f"{flight.name}_{seed}_{init}"
     cal = flight / "calibration.csv"
     if views is not None:
         cols = np.loadtxt(cal, delimiter=",", ndmin=2)[:, views]
         cal = tmp / f"{flight.name}_views.csv"
         np.savetxt(cal, cols, delimiter=",", fmt="%.12g")
-    cfg = SynthConfig(motion=str(flight / "motion.csv"), calibration=str(cal),
-                      image_size=(512, 512), up=(0.0, 0.0, -1.0), body_length=body,
-                      wing_length=wing, seed=seed)
-    synthesize(rec_dir, cfg, overwrite=True)
+    synthesize(rec_dir, flight_config(flight, seed, cal), overwrite=True)
     rec = load_recording(rec_dir)
     t0 = time.perf_counter()
     try:
@@ -123,7 +142,7 @@ def run(flight: Path, seed: int, init: str, prior, tmp: Path, views) -> dict:
         return {"failed": str(exc).split(": ", 1)[-1][:70]}
     dt = time.perf_counter() - t0
     write_track(result, rec_dir / "track", up=rec.up)
-    res = score(rec_dir / "track", rec_dir, body or 2.5)
+    res = score(rec_dir / "track", rec_dir, LENGTHS.get(flight.name, (2.5,))[0])
     res["flags"] = flag_scores(rec_dir / "track", rec_dir / "truth_kinematics.csv")
     res["fps"] = result.n / dt
     iou = np.asarray(result.iou, float)
@@ -143,13 +162,9 @@ def main() -> None:
     ap.add_argument("--prior", choices=["default", "others"], default="default",
                     help="the shipped database, or the other flights of FOLDER")
     args = ap.parse_args()
-    flights = sorted(p for p in args.folder.iterdir() if (p / "motion.csv").exists())
-    if args.flights:
-        flights = [p for p in flights if p.name in args.flights]
-    if not flights:
-        raise SystemExit(f"{args.folder}: no sub-folder with motion.csv")
+    flights = flight_folders(args.folder, args.flights)
     views = None if args.views is None else [int(v) for v in args.views.split(",")]
-    every = sorted(p for p in args.folder.iterdir() if (p / "motion.csv").exists())
+    every = flight_folders(args.folder)
     if args.prior == "others" and len(every) < 2:
         raise SystemExit(f"{args.folder}: --prior others needs at least two flights")
 

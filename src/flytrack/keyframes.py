@@ -205,7 +205,7 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
 
     Returns one TrackResult over ``frames``; its ``keyframes`` lists the anchored frames.
     """
-    from .track import TrackConfig, frame_rank, merge_results, track_recording
+    from .track import TrackConfig, frame_rank, frame_rows, merge_results, track_recording
 
     anchors = {k: kf.state for k, kf in keyframes.items() if k in frames}
     if not anchors:
@@ -214,7 +214,7 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
     fwd = track_recording(rec, frames=frames, prior=prior, config=config, shape=shape,
                           anchors=anchors, progress=progress)
     shape = fwd.shape
-    rows = {int(k): (fwd, i) for i, k in enumerate(fwd.frames)}
+    rows = frame_rows(fwd)
     for k, lo in _backward_spans(frames, anchors):
         back = track_recording(rec, frames=range(k, lo - 1, -1), prior=prior, config=config,
                                shape=shape, anchors={k: anchors[k]}, progress=progress)

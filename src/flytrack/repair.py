@@ -147,7 +147,7 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
     """
     from .init import registration_model
     from .segment import make_segmenters
-    from .track import TrackConfig, frame_rank, merge_results, track_recording
+    from .track import TrackConfig, frame_rank, frame_rows, merge_results, track_recording
 
     tcfg = config or TrackConfig()
     cfg = tcfg.repair
@@ -163,9 +163,9 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
     tried: set[int] = set()
     searches = 0
     handled: set[tuple[int, int]] = set()
-    # per frame to track (a first pass stopped where the fly was lost has fewer)
-    span = last - int(result.frames[0]) + 1
-    budget = max(12, int(np.ceil(cfg.searches_per_100 * max(result.n, span) / 100.0)))
+    # per frame to track, to ``last`` (a first pass stopped where the fly was lost has fewer)
+    budget = max(12, int(np.ceil(cfg.searches_per_100 * (last - int(result.frames[0]) + 1)
+                                 / 100.0)))
     timing = dict(result.timing)  # the first pass's, and the repair's own added to it
     timing["repair searches"] = 0.0
 
@@ -173,6 +173,7 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
         for k, v in part.timing.items():
             timing[k] = timing.get(k, 0.0) + v
         return part
+
     while True:
         spans = [s for s in _flagged_spans(result, cfg.min_span) if s not in handled]
         if not spans or searches >= budget:
@@ -188,9 +189,8 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
                                          stop=stop, progress=progress, segmenters=segs))
             if not tail.n:
                 break
-            rows = {int(f): (result, i) for i, f in enumerate(result.frames)}
-            rows.update({int(f): (tail, i) for i, f in enumerate(tail.frames)})
-            result = merge_results(result, rows, message=tail.message)
+            result = merge_results(result, {**frame_rows(result), **frame_rows(tail)},
+                                   message=tail.message)
             if tail.message:  # a corrupt frame: what was tracked so far
                 break
             continue
@@ -228,8 +228,8 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
             continue
         a, xa = anchor
         found_at.append(a)
-        old = {int(f): i for i, f in enumerate(result.frames)}
-        rows = {f: (result, i) for f, i in old.items()}
+        rows = frame_rows(result)
+        old = {f: i for f, (_, i) in rows.items()}
         runs = {"agree": 0}
         lost = lost_run_stop(cfg.lost_again)
 
@@ -266,8 +266,7 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
                       for f in part.frames)
             if new < now:
                 changed = True
-                for i, f in enumerate(part.frames):
-                    rows[int(f)] = (part, i)
+                rows.update(frame_rows(part))
         if changed:
             result = merge_results(result, rows)
         else:

@@ -338,13 +338,13 @@ def _track_both_ways(rec, frames: range, k0: int, x0, shape, prior, cfg, progres
     inner = cfg.one_pass()
     fwd = track_recording(rec, frames=range(k0, frames.stop), prior=prior, config=inner,
                           shape=shape, initial=x0, progress=progress, segmenters=segs)
-    rows = {int(f): (fwd, i) for i, f in enumerate(fwd.frames)}
+    rows = frame_rows(fwd)
     if fwd.message:  # a corrupt frame: what was tracked so far
         return fwd
     back = track_recording(rec, frames=range(k0, frames.start - 1, -1), prior=prior,
                            config=inner, shape=fwd.shape, initial=x0, progress=progress,
                            segmenters=segs)
-    rows.update({int(f): (back, i) for i, f in enumerate(back.frames) if f < k0})
+    rows.update({f: row for f, row in frame_rows(back).items() if f < k0})
     return merge_results(fwd, rows, message=back.message, started_at=int(k0))
 
 
@@ -562,7 +562,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
         camera_names=rec.camera_names, timing=timing, message=message, view_notes=view_notes,
         part_status=flags, evidence=ev,
     )
-    if anchors:  # keyframes.py repairs and turns over once all its passes are in
+    if anchors:  # keyframes.py turns the wings over once all its passes are in
         return result
     return _finish(rec, result, frames, prior, cfg, progress, pristine)
 
@@ -594,6 +594,11 @@ def frame_rank(result: TrackResult, i: int) -> tuple[int, float]:
     m = float(np.mean(iou[np.isfinite(iou)])) if np.any(np.isfinite(iou)) else 0.0
     r = result.residual_px[i]
     return int(flagged), float((r if np.isfinite(r) else 1e3) / max(m, 0.05))
+
+
+def frame_rows(result: TrackResult) -> dict[int, tuple[TrackResult, int]]:
+    """Every frame of a result as frame -> (result, row): what :func:`merge_results` takes."""
+    return {int(f): (result, i) for i, f in enumerate(result.frames)}
 
 
 def merge_results(base: TrackResult, rows: dict[int, tuple[TrackResult, int]],
