@@ -440,7 +440,6 @@ def test_a_fit_that_turns_the_body_faster_than_a_fly_is_bounded(clean_recording)
     assert not slowed and same is out
 
 
-
 def test_a_start_the_masks_do_not_give_is_sought_later_and_tracked_back(tmp_path_factory,
                                                                          monkeypatch):
     """Where the first frame's pose cannot be found from the masks (wings folded at a
