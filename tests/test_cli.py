@@ -213,3 +213,30 @@ def test_track_can_keep_the_wings_rotation_as_fitted(small_recording, tmp_path, 
             assert json.loads(f.attrs["options"])["wing_rotation"] == said
             assert json.loads(f.attrs["turned_over"]) == {} or not flag
     assert calls == [True, False]
+
+
+def test_track_can_keep_the_models_wing_outline(small_recording, tmp_path, capsys,
+                                                monkeypatch):
+    """--fixed-wings: the wings' chord profile is not fitted, and track.h5 says so."""
+    import json
+
+    import h5py
+
+    import flytrack.track as T
+
+    seen = []
+    real = T.track_recording
+
+    def spy(rec, **kw):
+        seen.append(kw["config"].fit_wings)
+        return real(rec, **kw)
+
+    monkeypatch.setattr(T, "track_recording", spy)
+    for flag, said in (([], "chord profile fitted"), (["--fixed-wings"], "the model's")):
+        out = tmp_path / str(len(seen))
+        code, _, err = run(["track", str(small_recording), "-o", str(out), "--frames", "0:6",
+                            *flag], capsys)
+        assert code == 0, err
+        with h5py.File(out / "track.h5") as f:
+            assert json.loads(f.attrs["options"])["wing_outline"] == said
+    assert seen[0] is True and seen[-1] is False

@@ -6,6 +6,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from flytrack.autoinit import AutoInitConfig, auto_initialize, body_axis
@@ -184,6 +186,46 @@ def test_the_wings_size_is_fitted_to_the_foreground(tmp_path):
     assert fit.iou_after > fit.iou_before
     assert fit.shape.wing_length == pytest.approx(true_shape.wing_length, rel=0.05)
     assert fit.shape.length == start.length  # the body as it was
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0))
+def test_a_wing_profile_keeps_span_hinge_and_edges(c1, c2):
+    from flytrack.shape_fit import wing_profile
+
+    shape = FlyShape()
+    out = wing_profile(shape, c1, c2)
+    w0, w1 = np.asarray(shape.wing_outline), np.asarray(out.wing_outline)
+    assert np.array_equal(w0[:, 1], w1[:, 1])  # span coordinates as they were
+    assert np.all(np.sign(w0[:, 0]) == np.sign(w1[:, 0]))  # leading edge stays leading
+    assert out.wing_length == shape.wing_length and out.hinge == shape.hinge
+    assert np.allclose(np.asarray(wing_profile(shape, 0.0, 0.0).wing_outline), w0)
+
+
+def _chord_centroid(shape) -> float:
+    """Span fraction of the wing's area centroid (chord-weighted)."""
+    w = np.asarray(shape.wing_outline)
+    return float(np.sum(np.abs(w[:, 0]) * w[:, 1]) / np.sum(np.abs(w[:, 0])) / w[:, 1].max())
+
+
+def test_the_wings_profile_is_fitted_to_several_frames(tmp_path):
+    from flytrack.shape_fit import fit_wing_profile, wing_iou, wing_profile
+
+    rec_dir = synthesize(tmp_path / "rec", SynthConfig(fly="model", frames=24, masks=False,
+                                                       seed=153, noise=0.004))
+    rec = load_recording(rec_dir)
+    poses = read_pose_csv(rec_dir / "truth.csv")
+    true_shape = FlyShape(**json.loads((rec_dir / "synth.json").read_text())["shape"])
+    frames = [12, 15, 18, 21]
+    targets = [frame_targets(rec, k) for k in frames]
+    start = wing_profile(true_shape, 1.5, -1.0)  # area moved out toward the tip
+    fit = fit_wing_profile(start, poses[frames], rec.cameras, targets)
+    assert fit.iou_after > fit.iou_before + 0.02
+    assert fit.iou_after == pytest.approx(wing_iou(fit.shape, poses[frames], rec.cameras,
+                                                   targets))
+    # the area's centroid back near the true wing's
+    truth_c, start_c, fit_c = (_chord_centroid(s) for s in (true_shape, start, fit.shape))
+    assert abs(fit_c - truth_c) < 0.3 * abs(start_c - truth_c)
 
 
 def test_restarts_mirror_each_wing_and_turn_each_and_both():

@@ -13,7 +13,13 @@ from hypothesis import strategies as st
 from flytrack.io import POSE_COLUMNS, load_recording, read_csv_columns
 from flytrack.kinematics import wing_angles, wing_quaternion
 from flytrack.model import FlyShape
-from flytrack.quality import EVIDENCE, PART_STATUS_COLUMNS, judge_poses, part_statuses
+from flytrack.quality import (
+    EVIDENCE,
+    PART_STATUS_COLUMNS,
+    QualityConfig,
+    judge_poses,
+    part_statuses,
+)
 
 from helpers import run_cli
 
@@ -77,6 +83,30 @@ def test_a_wing_turning_faster_than_a_wing_can_is_flagged():
     out = part_statuses(ev, ["fitted", "fitted"])
     assert out["left_wing_status"] == ["ok", "poor_fit"]
     assert out["right_wing_status"] == ["ok", "ok"]
+
+
+def test_a_frame_seen_in_fewer_views_than_three_flags_its_wings():
+    from flytrack.quality import frame_evidence
+    from flytrack.register import Correspondences
+
+    ev = _evidence(3, views_short=[0.0, 1.0, 0.0])
+    out = part_statuses(ev, ["fitted"] * 3)
+    assert out["left_wing_status"] == out["right_wing_status"] == ["ok", "poor_fit", "ok"]
+    assert out["status"] == ["ok", "poor_fit", "ok"]
+    assert out["body_status"] == ["ok", "poor_fit", "ok"]  # both wings in doubt
+    off = part_statuses(ev, ["fitted"] * 3, QualityConfig(flag_views_short=False))
+    assert off["status"] == ["ok"] * 3
+
+    # counted from the views that have the fly: three of four, two of three, two of two
+    class T:
+        fg = body = np.zeros((4, 4), np.float32)
+
+    m = {p: np.zeros((4, 4), bool) for p in ("body", "head", "left_wing", "right_wing")}
+    x = np.r_[np.zeros(3), 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 1]
+    for masks, short in (([m, m, m, None], 0.0), ([m, m, None], 1.0), ([m, m], 0.0)):
+        targets = [T() if v is not None else None for v in masks]
+        e = frame_evidence(x, None, 1e-3, targets, masks, Correspondences.empty(), 40)
+        assert e["views_short"] == short
 
 
 @given(st.lists(st.tuples(st.floats(0, 1), st.floats(0, 1), st.floats(0, 1),

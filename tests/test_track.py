@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from dataclasses import replace
 
@@ -476,3 +477,24 @@ def test_a_start_the_masks_do_not_give_is_sought_later_and_tracked_back(tmp_path
         RecordingError("automatic initialization failed: no pose fits")))
     with pytest.raises(RecordingError, match=r"no pose fits \(tried frames 0 to 20\)"):
         track_recording(rec, frames=range(0, 24), config=TrackConfig(auto_init=True))
+
+
+def test_the_wings_chord_profile_is_fitted_to_the_fly_while_tracking(flight_recording):
+    from flytrack.shape_fit import wing_profile
+
+    rec = load_recording(flight_recording)
+    true_shape = FlyShape(**json.loads((flight_recording / "synth.json").read_text())["shape"])
+
+    def centroid(shape):  # span fraction of the wing's chord-weighted centroid
+        w = np.asarray(shape.wing_outline)
+        return float(np.sum(np.abs(w[:, 0]) * w[:, 1]) / np.sum(np.abs(w[:, 0]))
+                     / w[:, 1].max())
+
+    start = wing_profile(true_shape, 1.0, -0.5)  # the wing's area moved out toward the tip
+    result = track_recording(rec, prior=default_database(), shape=start)
+    assert "wing fit" in result.timing
+    assert abs(centroid(result.shape) - centroid(true_shape)) < 0.3 * abs(
+        centroid(start) - centroid(true_shape))
+    kept = track_recording(rec, prior=default_database(), shape=start,
+                           config=TrackConfig(fit_wings=False), frames=range(0, 12))
+    assert centroid(kept.shape) == pytest.approx(centroid(start), abs=1e-9)

@@ -238,7 +238,7 @@ def _load_prior(prior_files, no_prior):
 
 def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, *,
                auto_init=False, fit_shape=False, keyframes=None, progress=None,
-               keep_turned_over=False):
+               keep_turned_over=False, fixed_wings=False):
     """Track a recording into ``output``; return (result, paths, seconds).
 
     ``keyframes``: a keyframes.csv to anchor the track on (keyframes.py); ``progress``
@@ -258,7 +258,7 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
     prior = _load_prior(prior_files, no_prior)
     from .wingflip import FlipConfig
 
-    config = TrackConfig(auto_init=auto_init, fit_shape=fit_shape,
+    config = TrackConfig(auto_init=auto_init, fit_shape=fit_shape, fit_wings=not fixed_wings,
                          flip=FlipConfig(enabled=not keep_turned_over))
     kfs = None
     if keyframes is not None:
@@ -293,7 +293,8 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
                or ("none" if no_prior else "default"),
                "init": "auto" if auto_init or rec.init_points is None else "init points",
                "recording": str(rec.path.resolve()),
-               "wing_rotation": "as fitted" if keep_turned_over else "leading edge leads"}
+               "wing_rotation": "as fitted" if keep_turned_over else "leading edge leads",
+               "wing_outline": "the model's" if fixed_wings else "chord profile fitted"}
     if keyframes is not None:
         options["keyframes"] = str(Path(keyframes).resolve())
     paths = write_track(result, output, up=rec.up, options=options, overwrite=overwrite,
@@ -334,14 +335,18 @@ def _status_line(result) -> str:
 @click.option("--keep-turned-over", is_flag=True,
               help="Keep each wing's rotation about its span as fitted: do not turn over a "
                    "wing whose trailing edge leads through mid-stroke.")
+@click.option("--fixed-wings", is_flag=True,
+              help="Keep the model's wing outline (scaled to the fly): do not fit its chord "
+                   "profile along the span to the first tracked frames.")
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
 def track(recording, output, frame_spec, prior_files, no_prior, auto_init, fit_shape,
-          keyframes, keep_turned_over, overwrite):
+          keyframes, keep_turned_over, fixed_wings, overwrite):
     """Track the fly's body and wings in RECORDING."""
     result, paths, seconds = _run_track(recording, output, frame_spec, prior_files, no_prior,
                                         overwrite, auto_init=auto_init, fit_shape=fit_shape,
                                         keyframes=keyframes,
-                                        keep_turned_over=keep_turned_over)
+                                        keep_turned_over=keep_turned_over,
+                                        fixed_wings=fixed_wings)
     click.echo(f"tracked {result.n} frames in {seconds:.1f} s ({result.n / seconds:.1f} "
                f"frames/s): {_status_line(result)}")
     if result.message:

@@ -11,7 +11,11 @@ and from the motion:
 - ``uncovered``: the fraction of appendage pixels (foreground off the body) that neither
   wing covers: a wing somewhere the model is not;
 - ``body_rate_deg_s``, ``*_speed_deg_s``: how fast the body and each wing (relative to the
-  body) turned from the previous frame.
+  body) turned from the previous frame;
+- ``views_short``: how many views fewer than three (or than the rig's cameras, if fewer)
+  the fly was seen in: where only two see it, a wing whose span lies near the plane of
+  their two lines of sight (the plane both views' silhouettes of it back-project to) has
+  its stroke position given by its foreshortened length alone.
 
 :func:`part_statuses` turns a track's evidence into per-part statuses and the frame's
 ``status`` (``ok`` only when every part is). Its thresholds (:class:`QualityConfig`) were
@@ -36,7 +40,7 @@ EVIDENCE = (
     "body_precision", "body_recall", "left_wing_precision", "right_wing_precision",
     "body_residual_px", "left_wing_residual_px", "right_wing_residual_px",
     "body_edges", "left_wing_edges", "right_wing_edges", "uncovered",
-    "body_rate_deg_s", "left_wing_speed_deg_s", "right_wing_speed_deg_s",
+    "body_rate_deg_s", "left_wing_speed_deg_s", "right_wing_speed_deg_s", "views_short",
 )
 
 
@@ -89,6 +93,7 @@ def frame_evidence(x: np.ndarray, prev: np.ndarray | None, dt: float, targets, m
             out[f"{p}_residual_px"] = float(np.mean(np.abs(corr.offset_px[sel])))
         if views:
             out[f"{p}_edges"] = k / (max_points_per_group * views)
+    out["views_short"] = float(max(0, min(3, len(targets)) - views))
     if prev is not None and np.all(np.isfinite(prev)) and dt > 0:
         out["body_rate_deg_s"] = _turn_deg(prev[3:7], x[3:7]) / dt
         out["left_wing_speed_deg_s"] = _turn_deg(prev[7:11], x[7:11]) / dt
@@ -121,6 +126,8 @@ class QualityConfig:
     the previous frame (faster than a wing's flip at the reversals); and when more
     than ``max_uncovered`` of the appendage pixels are covered by neither wing, the wing
     that explains less of them (the lower precision, or any below ``doubt_precision``).
+    Both wings are flagged in a frame seen in fewer than three views of a rig of three or
+    more (``flag_views_short``; see ``views_short``).
     The body is flagged when both wings are, when more than ``max_uncovered_body`` of the
     appendage pixels are uncovered, or when it turned faster than ``max_body_rate_deg_s``
     (above the tracker's own bound, TrackConfig.max_body_rate_deg_s: fires only without it).
@@ -135,6 +142,7 @@ class QualityConfig:
     doubt_precision: float = 0.8
     max_uncovered_body: float = 0.6
     max_body_rate_deg_s: float = 3.5e4
+    flag_views_short: bool = True
 
 
 def part_statuses(evidence: dict[str, np.ndarray], status: list[str],
@@ -155,6 +163,7 @@ def part_statuses(evidence: dict[str, np.ndarray], status: list[str],
         return np.where(np.isfinite(v), v, fill)
 
     unc = get("uncovered", 0.0)
+    short = get("views_short", 0.0) > 0 if cfg.flag_views_short else np.zeros(n, bool)
     prec = {s: get(f"{s}_precision", 1.0) for s in ("left_wing", "right_wing")}
     bad = {}
     for side, other in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
@@ -162,7 +171,7 @@ def part_statuses(evidence: dict[str, np.ndarray], status: list[str],
         bad[side] = ((prec[side] < cfg.min_wing_precision)
                      | (get(f"{side}_edges", 1.0) < cfg.min_wing_edges)
                      | (get(f"{side}_speed_deg_s", 0.0) > cfg.max_wing_speed_deg_s)
-                     | ((unc > cfg.max_uncovered) & doubt))
+                     | ((unc > cfg.max_uncovered) & doubt) | short)
     bad["body"] = ((bad["left_wing"] & bad["right_wing"]) | (unc > cfg.max_uncovered_body)
                    | (get("body_rate_deg_s", 0.0) > cfg.max_body_rate_deg_s))
     out = {}

@@ -218,7 +218,8 @@ class ReviewSession:
                        auto_init=options.get("init") == "auto" and
                        self.rec.init_points is not None,
                        keyframes=keyframes, progress=progress,
-                       keep_turned_over=options.get("wing_rotation") == "as fitted")
+                       keep_turned_over=options.get("wing_rotation") == "as fitted",
+                       fixed_wings=options.get("wing_outline") == "the model's")
             shutil.copy2(keyframes, dest / "keyframes.csv")
             self.load(dest)
         except (FlytrackError, OSError) as exc:

@@ -21,8 +21,9 @@ from .model import FlyModel, FlyShape
 from .register import register
 from .render import bounding_box, fill_projected
 
-__all__ = ["ShapeFit", "body_iou", "fit_body_shape", "fit_wing_scale", "grow_body",
-           "match_body_to_edges", "model_iou", "reshape", "scale_wings"]
+__all__ = ["ShapeFit", "body_iou", "fit_body_shape", "fit_wing_profile", "fit_wing_scale",
+           "grow_body", "match_body_to_edges", "model_iou", "reshape", "scale_wings",
+           "wing_iou", "wing_profile"]
 
 
 @dataclass
@@ -209,3 +210,62 @@ def fit_body_shape(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
     if not after > before:
         return ShapeFit(shape, before, before, count[0])
     return ShapeFit(fitted, before, after, count[0])
+
+
+def wing_profile(shape: FlyShape, c1: float, c2: float) -> FlyShape:
+    """The shape with its wings' chord redistributed along the span: each outline control
+    point's chord coordinate times ``exp(c1 u + c2 u^2)``, u = span fraction - 1/2 (c1 < 0
+    moves the wing's area toward the hinge, c2 > 0 narrows its middle relative to its
+    ends); span, hinge and the leading/trailing-edge split are kept."""
+    w = np.asarray(shape.wing_outline, float)
+    u = w[:, 1] / w[:, 1].max() - 0.5
+    x = w[:, 0] * np.exp(c1 * u + c2 * u * u)
+    return replace(shape, wing_outline=tuple(zip(x.tolist(), w[:, 1].tolist(), strict=True)))
+
+
+def wing_iou(shape: FlyShape, poses, cameras, frames_targets, *, n_wing: int = 32) -> float:
+    """Mean soft IoU, over frames and views, of both wings' silhouettes (anti-aliased)
+    and the appendage pixels, both off the image's body (a wing over the body does not
+    show): how well the wings' outline explains the wing pixels at the given poses."""
+    model = FlyModel(shape, n_u=4, n_v=4, n_wing=n_wing, wings=True)
+    vals = []
+    for pose, targets in zip(poses, frames_targets, strict=True):
+        rings = [model.world_rings(pose, p).reshape(-1, 3) for p in ("left_wing", "right_wing")]
+        for cam, t in zip(cameras, targets, strict=True):
+            if t is None or any(np.any(cam.depth(r) <= 0) for r in rings):
+                continue
+            sil = np.zeros(t.fg.shape, np.uint8)
+            for r in rings:
+                fill_projected(cam.project(r)[None], sil, t.box, closed_outline=True,
+                               antialias=True)
+            off_body = 1.0 - t.body
+            a = sil.astype(np.float32) * (off_body / 255.0)
+            m = t.fg * off_body
+            union = float(np.maximum(a, m).sum())
+            if union > 0:
+                vals.append(float(np.minimum(a, m).sum()) / union)
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def fit_wing_profile(shape: FlyShape, poses, cameras, frames_targets, *,
+                     bound: float = 3.0, max_evaluations: int = 120) -> ShapeFit:
+    """The wings' chord distribution along the span (:func:`wing_profile`) that best
+    explains the wing pixels of several frames at their tracked poses (:func:`wing_iou`,
+    Powell). One frame's wings leave the outline undetermined (their rotation about the
+    span trades against it); over many wingbeat phases and views it is not."""
+    count = [0]
+
+    def cost(c):
+        count[0] += 1
+        if np.any(np.abs(c) > bound):
+            return 1.0
+        v = wing_iou(wing_profile(shape, *c), poses, cameras, frames_targets)
+        return 1.0 - v if np.isfinite(v) else 1.0
+
+    before = 1.0 - cost(np.zeros(2))
+    res = minimize(cost, np.zeros(2), method="Powell",
+                   options={"maxfev": max_evaluations, "xtol": 1e-2, "ftol": 1e-4})
+    after = 1.0 - float(res.fun)
+    if not after > before:
+        return ShapeFit(shape, before, before, count[0])
+    return ShapeFit(wing_profile(shape, *res.x), before, after, count[0])

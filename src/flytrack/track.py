@@ -47,7 +47,7 @@ from .recover import (
 from .register import GROUP_INDEX, RegisterConfig, register, research
 from .repair import RepairConfig, lost_run_stop
 from .segment import SegmentConfig, make_segmenters
-from .shape_fit import fit_body_shape
+from .shape_fit import fit_body_shape, fit_wing_profile
 from .wingflip import FlipConfig, flip_result
 
 __all__ = ["STATUSES", "TrackConfig", "TrackResult", "track_recording"]
@@ -102,12 +102,21 @@ class TrackConfig:
     # 2e4 deg/s); a fit that does was dragged by a wing: fitted again with the wings kept
     # from moving the body, and the body's turn bounded to this
     max_body_rate_deg_s: float | None = 3.0e4
+    # the wings' chord distribution along the span fitted to the fly (shape_fit.py's
+    # fit_wing_profile) from ``fit_wings_frames`` ok frames of the first pass, every
+    # ``fit_wings_stride``-th, at their tracked poses; the rest is tracked with it when it
+    # explains the wing pixels better by ``fit_wings_min_gain`` (IoU)
+    fit_wings: bool = True
+    fit_wings_frames: int = 16
+    fit_wings_stride: int = 2
+    fit_wings_min_gain: float = 0.01
 
     def one_pass(self) -> TrackConfig:
         """These options for one pass of a larger track (the repair's, the two ways from a
-        later start): no repair of its own, no turn-over, which the whole track gets once."""
+        later start): no repair of its own, no turn-over, which the whole track gets once,
+        and the wings' outline as the track has it."""
         return replace(self, repair=replace(self.repair, enabled=False),
-                       flip=replace(self.flip, enabled=False))
+                       flip=replace(self.flip, enabled=False), fit_wings=False)
 
 
 @dataclass
@@ -215,6 +224,29 @@ def initial_state(rec: Recording, targets, shape: FlyShape | None, cfg: TrackCon
         x = update(fitted, x, P0, lambda z: register(fitted, z, rec.cameras, targets,
                                                      cfg.register), final).x
     return x, shape
+
+
+def _fit_wings(shape: FlyShape, frames: list, cams, cfg: TrackConfig) -> FlyShape | None:
+    """The shape with its wings' chord profile fitted to tracked frames ``(pose,
+    covariance, targets)``, or None when it does not explain the wing pixels better by
+    ``cfg.fit_wings_min_gain``. The poses were fitted with the old outline, which they
+    partly make up for (a wing turned about its span covers a wider or narrower chord):
+    so the profile is fitted, the poses fitted again with it (a short update from each),
+    the profile again from those, and the outcome compared with the old outline at its
+    own poses."""
+    poses = [f[0] for f in frames]
+    targets = [f[2] for f in frames]
+    first = fit_wing_profile(shape, poses, cams, targets)
+    if not first.iou_after > first.iou_before:
+        return None
+    model = registration_model(first.shape)
+    short = replace(cfg.filter, iterations=3, full_every=1)
+    again = [update(model, x, P, lambda z, t=t: register(model, z, cams, t, cfg.register),
+                    short).x for x, P, t in frames]
+    second = fit_wing_profile(first.shape, again, cams, targets)
+    if second.iou_after < first.iou_before + cfg.fit_wings_min_gain:
+        return None
+    return second.shape
 
 
 def _fit_cost(upd) -> float:
@@ -336,8 +368,9 @@ def _track_both_ways(rec, frames: range, k0: int, x0, shape, prior, cfg, progres
     """``frames`` tracked forward from frame k0 (pose x0) and backward from it to the
     first, as one result (before the repair and the wings' turn-over)."""
     inner = cfg.one_pass()
-    fwd = track_recording(rec, frames=range(k0, frames.stop), prior=prior, config=inner,
-                          shape=shape, initial=x0, progress=progress, segmenters=segs)
+    fwd = track_recording(rec, frames=range(k0, frames.stop), prior=prior,
+                          config=replace(inner, fit_wings=cfg.fit_wings), shape=shape,
+                          initial=x0, progress=progress, segmenters=segs)
     rows = frame_rows(fwd)
     if fwd.message:  # a corrupt frame: what was tracked so far
         return fwd
@@ -399,6 +432,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     # frames read and segmented
     timing = {"wait": 0.0, "predict": 0.0, "register+update": 0.0, "quality": 0.0,
               "segment": 0.0}
+    # the frames the wings' outline is fitted to (pose, covariance, targets), until it is
+    wing_frames = [] if cfg.fit_wings and anchors is None and lead is None else None
     model = None
     P = None
     if lead is not None:
@@ -538,7 +573,19 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 view_notes.append({"camera": rec.camera_names[c], "frame": int(k), "why": why})
             timing["quality"] += time.perf_counter() - t3
             keep(k, x, P, rpx, nc, iou, st, upd.iterations, prior_used, ev)
-            if stop is not None and stop(k, x, frame_status(ev, st, cfg.quality)):
+            judged = frame_status(ev, st, cfg.quality)
+            if (wing_frames is not None and judged == "ok"
+                    and len(states) % cfg.fit_wings_stride == 0):
+                wing_frames.append((x.copy(), P.copy(), targets))
+                if len(wing_frames) >= cfg.fit_wings_frames:
+                    t4 = time.perf_counter()
+                    fitted = _fit_wings(shape, wing_frames, cams, cfg)
+                    if fitted is not None:
+                        shape = fitted
+                        model = registration_model(shape)
+                    wing_frames = None
+                    timing["wing fit"] = time.perf_counter() - t4
+            if stop is not None and stop(k, x, judged):
                 break
             t_wait = time.perf_counter()
     except RecordingError as exc:
