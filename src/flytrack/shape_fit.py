@@ -77,17 +77,13 @@ def _mask_boxes(targets, against: str) -> list:
     return out
 
 
-def model_iou(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
-              parts=("body", "head"), against: str = "body", n_u: int = 16, n_v: int = 12,
-              n_wing: int = 8, mask_boxes: list | None = None) -> float:
-    """Mean soft IoU over the views of the shape's ``parts`` silhouettes (anti-aliased
-    coverage) and the targets' ``against`` masks (``"body"`` or ``"fg"``).
-
-    Only the box holding both the mask and the model is compared (``mask_boxes``, from
-    :func:`_mask_boxes`, saves finding the masks' boxes again on every call)."""
-    model = FlyModel(shape, n_u=n_u, n_v=n_v, n_wing=n_wing,
-                     wings=any(p in ("left_wing", "right_wing") for p in parts))
-    boxes = _mask_boxes(targets, against) if mask_boxes is None else mask_boxes
+def _view_ious(model: FlyModel, pose: np.ndarray, cameras, targets, parts, against: str,
+               boxes: list) -> list[float]:
+    """Per view with a target and a mask, the soft IoU of the model's ``parts`` (anti-aliased
+    coverage) at ``pose`` and the target's ``against`` mask (``body``, ``fg``, or
+    ``appendage``: the foreground and the model's coverage both off the image's body),
+    compared over the box holding both (``boxes``: :func:`_mask_boxes`; of ``fg`` for
+    ``appendage``)."""
     vals = []
     rings = [model.world_rings(pose, p) for p in parts]  # the same in every view
     sizes = np.cumsum([r.shape[0] * r.shape[1] for r in rings])[:-1]
@@ -111,10 +107,31 @@ def model_iou(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
                                closed_outline=model.parts[p].closed_outline,
                                antialias=True)
         a = sil.astype(np.float32) / 255.0
-        m = getattr(t, against)[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0]
+        crop = (slice(y0 - Y0, y1 - Y0), slice(x0 - X0, x1 - X0))
+        m = getattr(t, "fg" if against == "appendage" else against)[crop]
+        if against == "appendage":  # both off the image's body
+            off_body = 1.0 - t.body[crop]
+            a *= off_body
+            m = m * off_body
         union = float(np.maximum(a, m).sum())
         if union > 0:
             vals.append(float(np.minimum(a, m).sum()) / union)
+    return vals
+
+
+def model_iou(shape: FlyShape, pose: np.ndarray, cameras, targets, *,
+              parts=("body", "head"), against: str = "body", n_u: int = 16, n_v: int = 12,
+              n_wing: int = 8, mask_boxes: list | None = None) -> float:
+    """Mean soft IoU over the views of the shape's ``parts`` silhouettes (anti-aliased
+    coverage) and the targets' ``against`` masks (``"body"`` or ``"fg"``;
+    :func:`_view_ious`).
+
+    Only the box holding both the mask and the model is compared (``mask_boxes``, from
+    :func:`_mask_boxes`, saves finding the masks' boxes again on every call)."""
+    model = FlyModel(shape, n_u=n_u, n_v=n_v, n_wing=n_wing,
+                     wings=any(p in ("left_wing", "right_wing") for p in parts))
+    boxes = _mask_boxes(targets, against) if mask_boxes is None else mask_boxes
+    vals = _view_ious(model, pose, cameras, targets, parts, against, boxes)
     return float(np.mean(vals)) if vals else float("nan")
 
 
@@ -218,32 +235,22 @@ def wing_profile(shape: FlyShape, c1: float, c2: float) -> FlyShape:
     moves the wing's area toward the hinge, c2 > 0 narrows its middle relative to its
     ends); span, hinge and the leading/trailing-edge split are kept."""
     w = np.asarray(shape.wing_outline, float)
-    u = w[:, 1] / w[:, 1].max() - 0.5
+    u = w[:, 1] / shape.wing_length - 0.5
     x = w[:, 0] * np.exp(c1 * u + c2 * u * u)
     return replace(shape, wing_outline=tuple(zip(x.tolist(), w[:, 1].tolist(), strict=True)))
 
 
-def wing_iou(shape: FlyShape, poses, cameras, frames_targets, *, n_wing: int = 32) -> float:
-    """Mean soft IoU, over frames and views, of both wings' silhouettes (anti-aliased)
-    and the appendage pixels, both off the image's body (a wing over the body does not
-    show): how well the wings' outline explains the wing pixels at the given poses."""
+def wing_iou(shape: FlyShape, poses, cameras, frames_targets, *, n_wing: int = 32,
+             mask_boxes: list | None = None) -> float:
+    """Mean soft IoU, over frames and views, of both wings' silhouettes and the appendage
+    pixels, both off the image's body (a wing over the body does not show): how well the
+    wings' outline explains the wing pixels at the given poses. ``mask_boxes``: per frame,
+    :func:`_mask_boxes` of its targets' foreground."""
     model = FlyModel(shape, n_u=4, n_v=4, n_wing=n_wing, wings=True)
-    vals = []
-    for pose, targets in zip(poses, frames_targets, strict=True):
-        rings = [model.world_rings(pose, p).reshape(-1, 3) for p in ("left_wing", "right_wing")]
-        for cam, t in zip(cameras, targets, strict=True):
-            if t is None or any(np.any(cam.depth(r) <= 0) for r in rings):
-                continue
-            sil = np.zeros(t.fg.shape, np.uint8)
-            for r in rings:
-                fill_projected(cam.project(r)[None], sil, t.box, closed_outline=True,
-                               antialias=True)
-            off_body = 1.0 - t.body
-            a = sil.astype(np.float32) * (off_body / 255.0)
-            m = t.fg * off_body
-            union = float(np.maximum(a, m).sum())
-            if union > 0:
-                vals.append(float(np.minimum(a, m).sum()) / union)
+    boxes = mask_boxes or [_mask_boxes(t, "fg") for t in frames_targets]
+    vals = [v for pose, targets, b in zip(poses, frames_targets, boxes, strict=True)
+            for v in _view_ious(model, pose, cameras, targets, ("left_wing", "right_wing"),
+                                "appendage", b)]
     return float(np.mean(vals)) if vals else float("nan")
 
 
@@ -254,12 +261,14 @@ def fit_wing_profile(shape: FlyShape, poses, cameras, frames_targets, *,
     Powell). One frame's wings leave the outline undetermined (their rotation about the
     span trades against it); over many wingbeat phases and views it is not."""
     count = [0]
+    boxes = [_mask_boxes(t, "fg") for t in frames_targets]  # the same at every call
 
     def cost(c):
         count[0] += 1
         if np.any(np.abs(c) > bound):
             return 1.0
-        v = wing_iou(wing_profile(shape, *c), poses, cameras, frames_targets)
+        v = wing_iou(wing_profile(shape, *c), poses, cameras, frames_targets,
+                     mask_boxes=boxes)
         return 1.0 - v if np.isfinite(v) else 1.0
 
     before = 1.0 - cost(np.zeros(2))

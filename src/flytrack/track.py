@@ -573,7 +573,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 view_notes.append({"camera": rec.camera_names[c], "frame": int(k), "why": why})
             timing["quality"] += time.perf_counter() - t3
             keep(k, x, P, rpx, nc, iou, st, upd.iterations, prior_used, ev)
-            judged = frame_status(ev, st, cfg.quality)
+            # the frame judged as the track will judge it, where something asks
+            judged = (frame_status(ev, st, cfg.quality)
+                      if stop is not None or wing_frames is not None else None)
             if (wing_frames is not None and judged == "ok"
                     and len(states) % cfg.fit_wings_stride == 0):
                 wing_frames.append((x.copy(), P.copy(), targets))
