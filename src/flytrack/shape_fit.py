@@ -77,13 +77,19 @@ def _mask_boxes(targets, against: str) -> list:
     return out
 
 
+def _target_boxes(targets) -> list:
+    """Per view, the target's whole box (None without a target): as :func:`_mask_boxes`
+    gives, for comparing over the whole of it."""
+    return [None if t is None else tuple(t.box) for t in targets]
+
+
 def _view_ious(model: FlyModel, pose: np.ndarray, cameras, targets, parts, against: str,
                boxes: list) -> list[float]:
     """Per view with a target and a mask, the soft IoU of the model's ``parts`` (anti-aliased
     coverage) at ``pose`` and the target's ``against`` mask (``body``, ``fg``, or
     ``appendage``: the foreground and the model's coverage both off the image's body),
-    compared over the box holding both (``boxes``: :func:`_mask_boxes`; of ``fg`` for
-    ``appendage``)."""
+    compared over the box holding both (``boxes``: :func:`_mask_boxes`, or
+    :func:`_target_boxes`)."""
     vals = []
     rings = [model.world_rings(pose, p) for p in parts]  # the same in every view
     sizes = np.cumsum([r.shape[0] * r.shape[1] for r in rings])[:-1]
@@ -106,13 +112,14 @@ def _view_ious(model: FlyModel, pose: np.ndarray, cameras, targets, parts, again
                 fill_projected(q.reshape(r.shape[:2] + (2,)), sil, (x0, y0, x1, y1),
                                closed_outline=model.parts[p].closed_outline,
                                antialias=True)
-        a = sil.astype(np.float32) / 255.0
         crop = (slice(y0 - Y0, y1 - Y0), slice(x0 - X0, x1 - X0))
-        m = getattr(t, "fg" if against == "appendage" else against)[crop]
         if against == "appendage":  # both off the image's body
             off_body = 1.0 - t.body[crop]
-            a *= off_body
-            m = m * off_body
+            a = sil.astype(np.float32) * (off_body / 255.0)
+            m = t.fg[crop] * off_body
+        else:
+            a = sil.astype(np.float32) / 255.0
+            m = getattr(t, against)[crop]
         union = float(np.maximum(a, m).sum())
         if union > 0:
             vals.append(float(np.minimum(a, m).sum()) / union)
@@ -244,10 +251,10 @@ def wing_iou(shape: FlyShape, poses, cameras, frames_targets, *, n_wing: int = 3
              mask_boxes: list | None = None) -> float:
     """Mean soft IoU, over frames and views, of both wings' silhouettes and the appendage
     pixels, both off the image's body (a wing over the body does not show): how well the
-    wings' outline explains the wing pixels at the given poses. ``mask_boxes``: per frame,
-    :func:`_mask_boxes` of its targets' foreground."""
+    wings' outline explains the wing pixels at the given poses, compared over each view's
+    whole target box (``mask_boxes``: per frame, :func:`_target_boxes`)."""
     model = FlyModel(shape, n_u=4, n_v=4, n_wing=n_wing, wings=True)
-    boxes = mask_boxes or [_mask_boxes(t, "fg") for t in frames_targets]
+    boxes = mask_boxes or [_target_boxes(t) for t in frames_targets]
     vals = [v for pose, targets, b in zip(poses, frames_targets, boxes, strict=True)
             for v in _view_ious(model, pose, cameras, targets, ("left_wing", "right_wing"),
                                 "appendage", b)]
@@ -261,7 +268,7 @@ def fit_wing_profile(shape: FlyShape, poses, cameras, frames_targets, *,
     Powell). One frame's wings leave the outline undetermined (their rotation about the
     span trades against it); over many wingbeat phases and views it is not."""
     count = [0]
-    boxes = [_mask_boxes(t, "fg") for t in frames_targets]  # the same at every call
+    boxes = [_target_boxes(t) for t in frames_targets]  # the same at every call
 
     def cost(c):
         count[0] += 1
