@@ -16,7 +16,9 @@ against the motion: r.m.s. raw and after removing each quantity's median bias (p
 in % of body length; angle of attack mid-stroke only), the worst wing error (stroke or
 deviation) of any frame, the frames that are wrong (a wing's stroke or deviation more than
 30 deg off or the body roll more than 20 deg off) among the frames where the fly is in at
-least two views, how many of the wrong ones are flagged (status not ``ok``), frames/s and
+least two views (and, column ``whole``, those of them where every part of the fly, body and
+either wing, is whole in at least two views: not cut by an image's border, where a wing can
+be out of sight), how many of the wrong ones are flagged (status not ``ok``), frames/s and
 the statuses, and the model/foreground overlap (IoU, mean over views and frames).
 ``--views 0,1`` keeps only those cameras (two-camera rigs). ``--prior others`` predicts
 with a database of real motion instead of the shipped one (the generator's): each flight
@@ -49,6 +51,8 @@ from flytrack.track_output import write_track
 #: body length and wing length (mm) of the known flights (their README); others: defaults
 LENGTHS = {"exp099": (2.46, 2.25), "exp102": (2.42, 2.33), "exp035": (2.77, 2.29)}
 QUANTITIES = ("position", "roll", "pitch", "yaw", "stroke", "deviation", "aoa")
+#: truth_masks.h5 bits of the body and head, the left wing and the right wing
+TRUTH_BITS = (1, 2, 4)
 LIMITS = {"position": 3, "roll": 5, "pitch": 3, "yaw": 3, "stroke": 3, "deviation": 3, "aoa": 10}
 
 
@@ -110,12 +114,23 @@ def score(track_dir: Path, rec_dir: Path, body_length: float) -> dict:
                                    for q in ("stroke", "deviation")])), axis=0)
     wrong = (wing > 30) | (np.abs(err["roll_deg"]) > 20) | ~np.isfinite(wing)
     out["worst_wing"] = float(np.nanmax(wing)) if np.isfinite(wing).any() else float("nan")
-    # frames where the fly is in at least two views (truth masks)
+    # frames where the fly is in at least two views, and where each part (body and head,
+    # either wing) is whole (not cut by the image's border) in at least two (truth masks)
     with h5py.File(rec_dir / "truth_masks.h5") as f:
         names = [k for k in f if k != "pipette"]
-        seen = np.sum([np.count_nonzero(f[n][:].reshape(len(f[n]), -1) & 1, axis=1) > 20
-                       for n in names], axis=0)
+        seen = np.zeros(len(f[names[0]]), int)
+        whole = np.zeros((3, len(seen)), int)
+        for n in names:
+            m = f[n][:]
+            seen += np.count_nonzero(m.reshape(len(m), -1) & 1, axis=1) > 20
+            edge = np.concatenate([m[:, :3].reshape(len(m), -1), m[:, -3:].reshape(len(m), -1),
+                                   m[:, :, :3].reshape(len(m), -1),
+                                   m[:, :, -3:].reshape(len(m), -1)], axis=1)
+            for i, bit in enumerate(TRUTH_BITS):
+                shown = np.count_nonzero(m.reshape(len(m), -1) & bit, axis=1) > 20
+                whole[i] += shown & ~np.any(edge & bit, axis=1)
     in_view = seen[frames - frames[0]] >= 2
+    in_whole = np.all(whole[:, frames - frames[0]] >= 2, axis=0)
     status = np.genfromtxt(track_dir / "pose.csv", delimiter=",", names=True, dtype=None,
                            encoding="utf-8")["status"]
     flagged = np.asarray(status) != "ok"
@@ -123,6 +138,7 @@ def score(track_dir: Path, rec_dir: Path, body_length: float) -> dict:
     out["wrong_flagged"] = int((wrong & in_view & flagged).sum())
     out["right_flagged"] = int((~wrong & in_view & flagged).sum())
     out["in_view"] = int(in_view.sum())
+    out["wrong_whole"] = int((wrong & in_whole).sum())
     return out
 
 
@@ -180,7 +196,8 @@ def main() -> None:
           "wrong = wing > 30 or roll > 20 deg off (fly in >= 2 views), flagged = status not ok")
     head = (f"{'flight':8s} {'seed':>4s} {'init':6s} "
             + " ".join(f"{q[:8]:>11s}" for q in QUANTITIES)
-            + f" {'worst':>6s} {'wrong':>8s} {'flagged':>8s} {'IoU':>5s} {'fps':>5s}  statuses")
+            + f" {'worst':>6s} {'wrong':>8s} {'whole':>5s} {'flagged':>8s} {'IoU':>5s} "
+            f"{'fps':>5s}  statuses")
     print(head)
     summary = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -197,7 +214,8 @@ def main() -> None:
                                      for q in QUANTITIES)
                     st = ", ".join(f"{k} {v}" for k, v in sorted(r["status"].items()))
                     print(f"{flight.name:8s} {seed:4d} {init:6s} {cells} {r['worst_wing']:6.1f} "
-                          f"{r['wrong']:3d}/{r['in_view']:<4d} {r['wrong_flagged']:3d}/"
+                          f"{r['wrong']:3d}/{r['in_view']:<4d} {r['wrong_whole']:5d} "
+                          f"{r['wrong_flagged']:3d}/"
                           f"{r['right_flagged']:<4d} {r['iou']:5.2f} {r['fps']:5.1f}  {st}",
                           flush=True)
     if summary:
@@ -205,6 +223,9 @@ def main() -> None:
                for r in summary]
         print(f"limits (bias-removed) {LIMITS}, no wrong frame: met in {sum(met)} of "
               f"{len(summary)} runs")
+        print(f"wrong frames: {sum(r['wrong'] for r in summary)}, of which "
+              f"{sum(r['wrong_whole'] for r in summary)} where every part of the fly is whole "
+              "(not cut by an image's border) in at least two views (column whole)")
         print("flagged column: wrong frames flagged / right frames flagged (in >= 2 views)")
         print(flag_line([r["flags"] for r in summary]) + " (every frame)")
 
