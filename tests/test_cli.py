@@ -212,7 +212,8 @@ def test_track_can_keep_the_wings_rotation_as_fitted(small_recording, tmp_path, 
         with h5py.File(out / "track.h5") as f:
             assert json.loads(f.attrs["options"])["wing_rotation"] == said
             assert json.loads(f.attrs["turned_over"]) == {} or not flag
-    assert calls == [True, False]
+    # once for the backward pass's wings, once for the whole track; neither with the flag
+    assert calls == [True, True, False, False]
 
 
 def test_track_can_keep_the_models_wing_outline(small_recording, tmp_path, capsys,
@@ -240,3 +241,29 @@ def test_track_can_keep_the_models_wing_outline(small_recording, tmp_path, capsy
         with h5py.File(out / "track.h5") as f:
             assert json.loads(f.attrs["options"])["wing_outline"] == said
     assert seen[0] is True and seen[-1] is False
+
+
+def test_track_can_go_forward_only(small_recording, tmp_path, capsys, monkeypatch):
+    """--one-way: the recording is not tracked backwards as well, and track.h5 says so."""
+    import json
+
+    import h5py
+
+    import flytrack.track as T
+
+    seen = []
+    real = T._wings_both_ways
+
+    def spy(rec, result, *a, **kw):
+        seen.append(result.n)
+        return real(rec, result, *a, **kw)
+
+    monkeypatch.setattr(T, "_wings_both_ways", spy)
+    for flag, said in (([], "better of forward and backward"), (["--one-way"], "forward only")):
+        out = tmp_path / flag[0].strip("-") if flag else tmp_path / "both"
+        code, _, err = run(["track", str(small_recording), "-o", str(out), "--frames", "0:6",
+                            *flag], capsys)
+        assert code == 0, err
+        with h5py.File(out / "track.h5") as f:
+            assert json.loads(f.attrs["options"])["wings"] == said
+    assert seen == [6]  # once, for the run without the flag

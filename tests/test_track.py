@@ -156,6 +156,25 @@ def test_motion_prior_is_velocity_invariant():
     assert db.match(test[200:205])[1] == pytest.approx(220.0 / 275.0, rel=0.06)
 
 
+def test_a_database_played_backwards_predicts_motion_run_backwards():
+    from flytrack.model import wing_turn_deg
+
+    seq = make_trajectory("voluntary", 0.06, np.random.default_rng(5)).poses(
+        np.arange(300) / 6000.0)
+    db = MotionDatabase([seq], scales=[1.0], m=4)
+    back = db.reversed()
+    assert (back.m, back.match_on, back.max_cost) == (db.m, db.match_on, db.max_cost)
+    rev = seq[::-1]
+    errs = []
+    for k in (60, 110, 170):
+        hist, nxt = rev[k - db.m:k], rev[k]
+        pred_b, used = back.predict(hist)
+        assert used
+        errs.append((wing_turn_deg(pred_b, nxt), wing_turn_deg(db.predict(hist)[0], nxt)))
+    assert all(b < 0.5 for b, _ in errs)
+    assert sum(f for _, f in errs) > 3 * sum(b for b, _ in errs)
+
+
 def test_default_database_loads_and_predicts():
     db = default_database()
     assert len(db) == 3
@@ -170,6 +189,7 @@ def test_tracks_a_short_flight(flight_recording):
     truth = read_pose_csv(flight_recording / "truth.csv")
     result = track_recording(rec, prior=default_database())
     assert result.n == 48 and result.message == ""
+    assert "both ways" in result.timing  # tracked backwards as well, by default
     assert sum(s == "ok" for s in result.status) >= 45
     assert np.nanmedian(result.residual_px) < 1.0
     for sl, side in ((slice(7, 11), "left_wing"), (slice(11, 15), "right_wing")):
@@ -477,6 +497,42 @@ def test_a_start_the_masks_do_not_give_is_sought_later_and_tracked_back(tmp_path
         RecordingError("automatic initialization failed: no pose fits")))
     with pytest.raises(RecordingError, match=r"no pose fits \(tried frames 0 to 20\)"):
         track_recording(rec, frames=range(0, 24), config=TrackConfig(auto_init=True))
+
+
+def test_a_wing_turned_about_its_span_is_taken_from_the_backward_pass(flight_recording):
+    from flytrack.segment import make_segmenters
+    from flytrack.track import _wings_both_ways, wing_overlaps
+    from flytrack.wingflip import flip_result
+
+    rec = load_recording(flight_recording)
+    truth = read_pose_csv(flight_recording / "truth.csv")
+    prior = default_database()
+    one = track_recording(rec, prior=prior, config=TrackConfig(both_ways=False))
+    assert "both ways" not in one.timing
+    # the left wing turned 60 deg about its span for ten frames, as a pass carries a
+    # rotation taken wrong at a reversal through a half-stroke
+    bad = one.state.copy()
+    a = wing_angles(bad[20:30, 7:11], "left_wing")
+    bad[20:30, 7:11] = wing_quaternion(a[:, 0], a[:, 1], a[:, 2] + np.deg2rad(60), "left_wing")
+    model = registration_model(one.shape)
+    targets = _targets(rec, 25)
+    assert (wing_overlaps(model, bad[25], rec.cameras, targets)["left_wing"]
+            < wing_overlaps(model, one.state[25], rec.cameras, targets)["left_wing"])
+    both = flip_result(_wings_both_ways(rec, replace(one, state=bad), prior, TrackConfig(),
+                                        make_segmenters(rec)))  # as the track finishes
+
+    def psi_err(states):
+        d = wing_angles(states[:, 7:11], "left_wing")[:, 2] - wing_angles(
+            truth[:, 7:11], "left_wing")[:, 2]
+        return np.rad2deg(np.abs((d + np.pi) % (2 * np.pi) - np.pi))
+
+    assert np.median(psi_err(bad)[20:30]) > 45
+    assert np.median(psi_err(both.state)[20:30]) < 15
+    # elsewhere nothing is made worse
+    stroke = [np.sqrt(np.mean((wing_angles(x[:, 11:15], "right_wing")[:, 0]
+                               - wing_angles(truth[:, 11:15], "right_wing")[:, 0]) ** 2))
+              for x in (one.state, both.state)]
+    assert stroke[1] < stroke[0] + np.deg2rad(0.5)
 
 
 def test_the_wings_chord_profile_is_fitted_to_the_fly_while_tracking(flight_recording):

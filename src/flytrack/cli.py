@@ -238,7 +238,7 @@ def _load_prior(prior_files, no_prior):
 
 def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, *,
                auto_init=False, fit_shape=False, keyframes=None, progress=None,
-               keep_turned_over=False, fixed_wings=False):
+               keep_turned_over=False, fixed_wings=False, one_way=False):
     """Track a recording into ``output``; return (result, paths, seconds).
 
     ``keyframes``: a keyframes.csv to anchor the track on (keyframes.py); ``progress``
@@ -259,7 +259,7 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
     from .wingflip import FlipConfig
 
     config = TrackConfig(auto_init=auto_init, fit_shape=fit_shape, fit_wings=not fixed_wings,
-                         flip=FlipConfig(enabled=not keep_turned_over))
+                         flip=FlipConfig(enabled=not keep_turned_over), both_ways=not one_way)
     kfs = None
     if keyframes is not None:
         from .errors import RecordingError
@@ -294,7 +294,8 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
                "init": "auto" if auto_init or rec.init_points is None else "init points",
                "recording": str(rec.path.resolve()),
                "wing_rotation": "as fitted" if keep_turned_over else "leading edge leads",
-               "wing_outline": "the model's" if fixed_wings else "chord profile fitted"}
+               "wing_outline": "the model's" if fixed_wings else "chord profile fitted",
+               "wings": "forward only" if one_way else "better of forward and backward"}
     if keyframes is not None:
         options["keyframes"] = str(Path(keyframes).resolve())
     paths = write_track(result, output, up=rec.up, options=options, overwrite=overwrite,
@@ -338,15 +339,18 @@ def _status_line(result) -> str:
 @click.option("--fixed-wings", is_flag=True,
               help="Keep the model's wing outline (scaled to the fly): do not fit its chord "
                    "profile along the span to the first tracked frames.")
+@click.option("--one-way", is_flag=True,
+              help="Track forward only (about twice as fast): do not also track the "
+                   "recording backwards and take each frame's better-fitting wings.")
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
 def track(recording, output, frame_spec, prior_files, no_prior, auto_init, fit_shape,
-          keyframes, keep_turned_over, fixed_wings, overwrite):
+          keyframes, keep_turned_over, fixed_wings, one_way, overwrite):
     """Track the fly's body and wings in RECORDING."""
     result, paths, seconds = _run_track(recording, output, frame_spec, prior_files, no_prior,
                                         overwrite, auto_init=auto_init, fit_shape=fit_shape,
                                         keyframes=keyframes,
                                         keep_turned_over=keep_turned_over,
-                                        fixed_wings=fixed_wings)
+                                        fixed_wings=fixed_wings, one_way=one_way)
     click.echo(f"tracked {result.n} frames in {seconds:.1f} s ({result.n / seconds:.1f} "
                f"frames/s): {_status_line(result)}")
     if result.message:

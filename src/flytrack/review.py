@@ -219,7 +219,8 @@ class ReviewSession:
                        self.rec.init_points is not None,
                        keyframes=keyframes, progress=progress,
                        keep_turned_over=options.get("wing_rotation") == "as fitted",
-                       fixed_wings=options.get("wing_outline") == "the model's")
+                       fixed_wings=options.get("wing_outline") == "the model's",
+                       one_way=options.get("wings") == "forward only")
             shutil.copy2(keyframes, dest / "keyframes.csv")
             self.load(dest)
         except (FlytrackError, OSError) as exc:

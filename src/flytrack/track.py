@@ -24,7 +24,7 @@ from .errors import RecordingError
 from .filter import FilterConfig, process_noise, update
 from .init import pose_from_landmarks, registration_model, triangulate_init_points
 from .io import Recording
-from .model import FlyModel, FlyShape, body_turn_deg, wing_turn_deg
+from .model import WING_SIDES, WING_SLICES, FlyModel, FlyShape, body_turn_deg, wing_turn_deg
 from .pipeline import segmented_frames
 from .prior import MotionDatabase, constant_velocity
 from .quality import (
@@ -96,6 +96,11 @@ class TrackConfig:
     # instead of re-rendering its occluding contour (15-25 % faster; mixed on hard cases)
     refine_by_search: bool = False
     recover: RecoverConfig = field(default_factory=RecoverConfig)
+    # the whole recording tracked backwards too, from the last ok frame, and each frame's
+    # wing taken from that pass where it fits the images better (see _wings_both_ways)
+    both_ways: bool = True
+    both_ways_body_deg: float = 10.0  # where the two passes' bodies agree this well
+    both_ways_body_bl: float = 0.12  # and this close (body lengths)
     # each wing's turn-over about its span resolved over the whole track (wingflip.py)
     flip: FlipConfig = field(default_factory=FlipConfig)
     # no fly turns its body faster than this (real take-offs and escapes: up to about
@@ -116,7 +121,8 @@ class TrackConfig:
         later start): no repair of its own, no turn-over, which the whole track gets once,
         and the wings' outline as the track has it."""
         return replace(self, repair=replace(self.repair, enabled=False),
-                       flip=replace(self.flip, enabled=False), fit_wings=False)
+                       flip=replace(self.flip, enabled=False), fit_wings=False,
+                       both_ways=False)
 
 
 @dataclass
@@ -628,7 +634,92 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
         result, found = repair_track(rec, result, prior=prior, config=cfg, progress=progress,
                                      segmenters=segs, until=frames[-1])
         result.found_again = found
+    if cfg.both_ways and not result.message and result.n > 2:
+        t0 = time.perf_counter()
+        result = _wings_both_ways(rec, result, prior, cfg, segs)
+        result.timing["both ways"] = time.perf_counter() - t0
     return flip_result(result, cfg.flip)
+
+
+def wing_overlaps(model: FlyModel, x: np.ndarray, cameras, targets) -> dict[str, float]:
+    """Per wing, how well its silhouettes at state x fit the images: the IoU, pooled over
+    the views, of its pixels off the body (model's or image's) and the appendage pixels
+    (foreground off the body) that the other wing leaves uncovered."""
+    masks = part_masks(model, x, cameras, targets)
+    out = {}
+    for side, other in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
+        inter = union = 0
+        for m, t in zip(masks, targets, strict=True):
+            if m is None:
+                continue
+            off = ~(m["body"] | m["head"] | (t.body > 0.5))
+            free = (t.fg > 0.5) & off & ~m[other]
+            wing = m[side] & off
+            inter += np.count_nonzero(wing & free)
+            union += np.count_nonzero(wing | free)
+        out[side] = inter / union if union else float("nan")
+    return out
+
+
+def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs
+                     ) -> TrackResult:
+    """Each wing of the track taken, frame by frame, from a second pass that tracks the
+    recording backwards from its last ``ok`` frame, where that pass's frame is ``ok``, its
+    body agrees with the track's and its wing fits the images better (:func:`wing_overlaps`).
+
+    A wing's rotation about its span is the angle silhouettes settle least, and the
+    tracker carries a wrong one through a half-stroke: entered at a stroke reversal, it
+    lasts until the next. Tracked backwards (predicted by the motion database played
+    backwards), the same half-stroke is entered from its other reversal, so the two passes'
+    wrong half-strokes seldom coincide, and where they differ the images can choose
+    (README)."""
+    ok = [i for i, st in enumerate(result.status) if st == "ok"]
+    if not ok or ok[-1] == 0:
+        return result
+    last = ok[-1]
+    k_last, k_first = int(result.frames[last]), int(result.frames[0])
+    back = track_recording(rec, frames=range(k_last, k_first - 1, -1),
+                           prior=None if prior is None else prior.reversed(),
+                           config=cfg.one_pass(), shape=result.shape,
+                           initial=result.state[last], segmenters=segs)
+    # in frame order, its own wings' turn-over resolved (a turned-over wing's silhouettes
+    # are the same: the images could not choose between the two)
+    back = flip_result(merge_results(back, frame_rows(back)), cfg.flip)
+    row = {int(f): i for i, f in enumerate(back.frames)}
+    length = result.shape.head_tip[0] - result.shape.tail[0]
+    cands = []
+    for i, k in enumerate(result.frames):
+        j = row.get(int(k))
+        if (j is None or back.status[j] != "ok" or result.status[i] in ("predicted", "lost")
+                or body_turn_deg(result.state[i], back.state[j]) > cfg.both_ways_body_deg
+                or np.linalg.norm(result.state[i, :3] - back.state[j, :3])
+                > cfg.both_ways_body_bl * length):
+            continue
+        sides = [s for s in WING_SIDES if back.part_status[f"{s}_status"][j] == "ok"
+                 and np.any(result.state[i, WING_SLICES[s]] != back.state[j, WING_SLICES[s]])]
+        if sides:
+            cands.append((int(k), i, j, sides))
+    if not cands:
+        return result
+    state = result.state.copy()
+    parts = {c: list(v) for c, v in result.part_status.items()}
+    status = list(result.status)
+    model = registration_model(result.shape)
+    cams = rec.cameras
+    by_frame = {k: (i, j, sides) for k, i, j, sides in cands}
+    for k, targets in segmented_frames(rec, sorted(by_frame), copy.deepcopy(segs), cfg.register,
+                                       read_workers=cfg.read_workers,
+                                       process=cfg.segment_process):
+        i, j, sides = by_frame[int(k)]
+        mine = wing_overlaps(model, result.state[i], cams, targets)
+        theirs = wing_overlaps(model, back.state[j], cams, targets)
+        for s in sides:
+            if theirs[s] > mine[s] or (np.isnan(mine[s]) and np.isfinite(theirs[s])):
+                state[i, WING_SLICES[s]] = back.state[j, WING_SLICES[s]]
+                parts[f"{s}_status"][i] = "ok"
+        if all(parts[c][i] == "ok" for c in PART_STATUS_COLUMNS):
+            status[i] = "ok"  # the frame is ok when all three parts are (quality.py)
+    return replace(result, state=state, part_status=parts, status=status)
 
 
 def frame_rank(result: TrackResult, i: int) -> tuple[int, float]:
