@@ -268,8 +268,9 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
         kfs = read_keyframes(keyframes, n_frames=rec.n_frames, first_frame=rec.first_frame)
         if not kfs:
             raise RecordingError(f"{keyframes}: no keyframes in the file")
-    # frames done: forward, then backward from each keyframe to the one before it
-    total = len(frames) if kfs is None else keyframe_work(frames, kfs)
+    # frames done: forward (and backward, both ways), or forward, then backward from each
+    # keyframe to the one before it
+    total = len(frames) * (1 if one_way else 2) if kfs is None else keyframe_work(frames, kfs)
     t0 = time.perf_counter()
     with tqdm(total=total, unit="frame", desc="track", disable=None, leave=False) as bar:
         done = [0]

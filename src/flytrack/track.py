@@ -50,7 +50,7 @@ from .segment import SegmentConfig, make_segmenters
 from .shape_fit import fit_body_shape, fit_wing_profile
 from .wingflip import FlipConfig, flip_result
 
-__all__ = ["STATUSES", "TrackConfig", "TrackResult", "track_recording"]
+__all__ = ["STATUSES", "TrackConfig", "TrackResult", "track_recording", "wing_overlaps"]
 
 STATUSES = ("ok", "poor_fit", "predicted", "lost")
 
@@ -636,7 +636,7 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
         result.found_again = found
     if cfg.both_ways and not result.message and result.n > 2:
         t0 = time.perf_counter()
-        result = _wings_both_ways(rec, result, prior, cfg, segs)
+        result = _wings_both_ways(rec, result, prior, cfg, segs, progress)
         result.timing["both ways"] = time.perf_counter() - t0
     return flip_result(result, cfg.flip)
 
@@ -661,7 +661,7 @@ def wing_overlaps(model: FlyModel, x: np.ndarray, cameras, targets) -> dict[str,
     return out
 
 
-def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs
+def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, progress=None
                      ) -> TrackResult:
     """Each wing of the track taken, frame by frame, from a second pass that tracks the
     recording backwards from its last ``ok`` frame, where that pass's frame is ``ok``, its
@@ -681,7 +681,7 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs
     back = track_recording(rec, frames=range(k_last, k_first - 1, -1),
                            prior=None if prior is None else prior.reversed(),
                            config=cfg.one_pass(), shape=result.shape,
-                           initial=result.state[last], segmenters=segs)
+                           initial=result.state[last], segmenters=segs, progress=progress)
     # in frame order, its own wings' turn-over resolved (a turned-over wing's silhouettes
     # are the same: the images could not choose between the two)
     back = flip_result(merge_results(back, frame_rows(back)), cfg.flip)
