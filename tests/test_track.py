@@ -499,7 +499,8 @@ def test_a_start_the_masks_do_not_give_is_sought_later_and_tracked_back(tmp_path
         track_recording(rec, frames=range(0, 24), config=TrackConfig(auto_init=True))
 
 
-def test_a_wing_turned_about_its_span_is_taken_from_the_backward_pass(flight_recording):
+def test_a_wing_turned_about_its_span_is_taken_from_the_backward_pass(flight_recording,
+                                                                       monkeypatch):
     from flytrack.segment import make_segmenters
     from flytrack.track import _wings_both_ways, wing_overlaps
     from flytrack.wingflip import flip_result
@@ -533,6 +534,22 @@ def test_a_wing_turned_about_its_span_is_taken_from_the_backward_pass(flight_rec
                                - wing_angles(truth[:, 11:15], "right_wing")[:, 0]) ** 2))
               for x in (one.state, both.state)]
     assert stroke[1] < stroke[0] + np.deg2rad(0.5)
+    # the backward pass starts where the last long run of ok frames ends, not at an ok
+    # frame or two among flagged ones
+    import flytrack.track as T
+
+    starts = []
+    real = T.track_recording
+
+    def spy(rec, **kw):
+        starts.append(kw["frames"][0])
+        return real(rec, **kw)
+
+    monkeypatch.setattr(T, "track_recording", spy)
+    status = ["ok"] * 44 + ["poor_fit", "poor_fit", "ok", "poor_fit"]
+    _wings_both_ways(rec, replace(one, status=status, state=bad), prior, TrackConfig(),
+                     make_segmenters(rec))
+    assert starts == [43]
 
 
 def test_the_wings_chord_profile_is_fitted_to_the_fly_while_tracking(flight_recording):

@@ -24,6 +24,7 @@ from .errors import RecordingError
 from .filter import FilterConfig, process_noise, update
 from .init import pose_from_landmarks, registration_model, triangulate_init_points
 from .io import Recording
+from .kinematics import finite_runs
 from .model import WING_SIDES, WING_SLICES, FlyModel, FlyShape, body_turn_deg, wing_turn_deg
 from .pipeline import segmented_frames
 from .prior import MotionDatabase, constant_velocity
@@ -101,6 +102,7 @@ class TrackConfig:
     both_ways: bool = True
     both_ways_body_deg: float = 10.0  # where the two passes' bodies agree this well
     both_ways_body_bl: float = 0.12  # and this close (body lengths)
+    both_ways_start_run: int = 8  # it starts where the last run of this many ok frames ends
     # each wing's turn-over about its span resolved over the whole track (wingflip.py)
     flip: FlipConfig = field(default_factory=FlipConfig)
     # no fly turns its body faster than this (real take-offs and escapes: up to about
@@ -664,8 +666,9 @@ def wing_overlaps(model: FlyModel, x: np.ndarray, cameras, targets) -> dict[str,
 def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, progress=None
                      ) -> TrackResult:
     """Each wing of the track taken, frame by frame, from a second pass that tracks the
-    recording backwards from its last ``ok`` frame, where that pass's frame is ``ok``, its
-    body agrees with the track's and its wing fits the images better (:func:`wing_overlaps`).
+    recording backwards from the end of its last run of ``ok`` frames, where that pass's
+    frame is ``ok``, its body agrees with the track's and its wing fits the images better
+    (:func:`wing_overlaps`).
 
     A wing's rotation about its span is the angle silhouettes settle least, and the
     tracker carries a wrong one through a half-stroke: entered at a stroke reversal, it
@@ -673,10 +676,15 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, pr
     backwards), the same half-stroke is entered from its other reversal, so the two passes'
     wrong half-strokes seldom coincide, and where they differ the images can choose
     (README)."""
-    ok = [i for i, st in enumerate(result.status) if st == "ok"]
-    if not ok or ok[-1] == 0:
+    # from the end of the last run of ok frames long enough to trust (an ok frame or two
+    # among flagged ones, where the fly leaves the views, is a poor start)
+    runs = finite_runs(np.array([st == "ok" for st in result.status]))
+    if not runs:
         return result
-    last = ok[-1]
+    long = [(a, b) for a, b in runs if b - a >= cfg.both_ways_start_run]
+    last = int((long or runs)[-1][1]) - 1
+    if last == 0:
+        return result
     k_last, k_first = int(result.frames[last]), int(result.frames[0])
     back = track_recording(rec, frames=range(k_last, k_first - 1, -1),
                            prior=None if prior is None else prior.reversed(),
