@@ -122,13 +122,16 @@ def score(track_dir: Path, rec_dir: Path, body_length: float) -> dict:
         whole = np.zeros((3, len(seen)), int)
         for n in names:
             m = f[n][:]
-            seen += np.count_nonzero(m.reshape(len(m), -1) & 1, axis=1) > 20
-            edge = np.concatenate([m[:, :3].reshape(len(m), -1), m[:, -3:].reshape(len(m), -1),
-                                   m[:, :, :3].reshape(len(m), -1),
-                                   m[:, :, -3:].reshape(len(m), -1)], axis=1)
+            flat = m.reshape(len(m), -1)
+            # the bits of the pixels within 3 px of the image's border, per frame
+            edge = np.bitwise_or.reduce(np.concatenate(
+                [m[:, :3].reshape(len(m), -1), m[:, -3:].reshape(len(m), -1),
+                 m[:, :, :3].reshape(len(m), -1), m[:, :, -3:].reshape(len(m), -1)], axis=1),
+                axis=1)
+            seen += np.count_nonzero(flat & 1, axis=1) > 20
             for i, bit in enumerate(TRUTH_BITS):
-                shown = np.count_nonzero(m.reshape(len(m), -1) & bit, axis=1) > 20
-                whole[i] += shown & ~np.any(edge & bit, axis=1)
+                shown = np.count_nonzero(flat & bit, axis=1) > 20
+                whole[i] += shown & (edge & bit == 0)
     in_view = seen[frames - frames[0]] >= 2
     in_whole = np.all(whole[:, frames - frames[0]] >= 2, axis=0)
     status = np.genfromtxt(track_dir / "pose.csv", delimiter=",", names=True, dtype=None,

@@ -501,8 +501,9 @@ def test_a_start_the_masks_do_not_give_is_sought_later_and_tracked_back(tmp_path
 
 def test_a_wing_turned_about_its_span_is_taken_from_the_backward_pass(flight_recording,
                                                                        monkeypatch):
+    from flytrack.recover import check_wings, part_masks
     from flytrack.segment import make_segmenters
-    from flytrack.track import _wings_both_ways, wing_overlaps
+    from flytrack.track import _wings_both_ways
     from flytrack.wingflip import flip_result
 
     rec = load_recording(flight_recording)
@@ -517,8 +518,11 @@ def test_a_wing_turned_about_its_span_is_taken_from_the_backward_pass(flight_rec
     bad[20:30, 7:11] = wing_quaternion(a[:, 0], a[:, 1], a[:, 2] + np.deg2rad(60), "left_wing")
     model = registration_model(one.shape)
     targets = _targets(rec, 25)
-    assert (wing_overlaps(model, bad[25], rec.cameras, targets)["left_wing"]
-            < wing_overlaps(model, one.state[25], rec.cameras, targets)["left_wing"])
+
+    def overlap(x):
+        return check_wings(part_masks(model, x, rec.cameras, targets), targets).overlap
+
+    assert overlap(bad[25])["left_wing"] < overlap(one.state[25])["left_wing"]
     both = flip_result(_wings_both_ways(rec, replace(one, state=bad), prior, TrackConfig(),
                                         make_segmenters(rec)))  # as the track finishes
 

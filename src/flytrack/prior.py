@@ -144,9 +144,6 @@ class MotionDatabase:
                 valid.append(v)
         self.n_sequences = len(pieces)
         self._pieces = pieces
-        self._options = dict(scales=self.scales, m=m, max_cost=max_cost,
-                             body_from_database=body_from_database, min_motion=min_motion,
-                             match_on=match_on)
         self._seq = np.concatenate(seqs) if seqs else np.zeros((0, 15))
         self._scale = np.concatenate(scale_of) if seqs else np.zeros(0)
         self._valid = np.concatenate(valid) if seqs else np.zeros(0, bool)
@@ -156,7 +153,9 @@ class MotionDatabase:
         """The same database played backwards in time, with the same options: the prior of
         a pass that tracks a recording from its end (a wing's motion run backwards, its
         turn at each reversal before and after swapped, is what that pass sees)."""
-        return MotionDatabase([q[::-1] for q in self._pieces], **self._options)
+        return MotionDatabase([q[::-1] for q in self._pieces], scales=self.scales, m=self.m,
+                              max_cost=self.max_cost, body_from_database=self.body_from_database,
+                              min_motion=self.min_motion, match_on=self.match_on)
 
     def __len__(self) -> int:
         return self.n_sequences

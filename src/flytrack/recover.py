@@ -50,11 +50,14 @@ class RecoverConfig:
 
 @dataclass
 class WingCheck:
-    """Per wing, the precision of its silhouettes, pooled over the views that see the fly."""
+    """Per wing, the precision of its silhouettes, pooled over the views that see the fly,
+    and its ``overlap``: the IoU, pooled likewise, of its pixels off the body and the
+    appendage pixels the other wing leaves uncovered (how well it fits the images)."""
 
     precision: dict
     appendage: list  # per camera: bool mask of appendage pixels over the target box, or None
     masks: list  # the part masks (:func:`part_masks`) the check was made from
+    overlap: dict
 
 
 def _render(model: FlyModel, x: np.ndarray, part: str, cam, box, rings=None) -> np.ndarray:
@@ -99,6 +102,7 @@ def check_wings(masks: list, targets) -> WingCheck:
     """How well each wing's silhouette lies on the foreground (see the module), from the
     part masks of a state (:func:`part_masks`)."""
     prec = {"left_wing": [], "right_wing": []}
+    fit = {"left_wing": [], "right_wing": []}
     app = []
     for m, t in zip(masks, targets, strict=True):
         if m is None:
@@ -108,17 +112,25 @@ def check_wings(masks: list, targets) -> WingCheck:
         seg_body = t.body > 0.5
         fg = t.fg > 0.5
         app.append(fg & ~seg_body & ~body)
-        for side in prec:
+        for side, other in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
             # the wing's pixels off the body (model's or image's): on the foreground?
             w = m[side] & ~body & ~seg_body
             prec[side].append((np.count_nonzero(w & fg), np.count_nonzero(w)))
+            free = app[-1] & ~m[other]
+            fit[side].append((np.count_nonzero(w & free), np.count_nonzero(w | free)))
     # pooled over the views: a wing seen edge-on (a sliver, where the rendering's half a
     # pixel of widening is most of it) counts as little as it shows
+    return WingCheck(_pooled(prec), app, masks, _pooled(fit))
+
+
+def _pooled(counts: dict) -> dict:
+    """Per wing, the ratio of its (numerator, denominator) counts summed over the views;
+    NaN where the denominators are all 0."""
     out = {}
-    for side, v in prec.items():
+    for side, v in counts.items():
         hits, n = (sum(a for a, _ in v), sum(b for _, b in v)) if v else (0, 0)
         out[side] = float(hits / n) if n else float("nan")
-    return WingCheck(out, app, masks)
+    return out
 
 
 def wing_hypotheses(x: np.ndarray, side: str, cfg: RecoverConfig) -> np.ndarray:

@@ -51,7 +51,7 @@ from .segment import SegmentConfig, make_segmenters
 from .shape_fit import fit_body_shape, fit_wing_profile
 from .wingflip import FlipConfig, flip_result
 
-__all__ = ["STATUSES", "TrackConfig", "TrackResult", "track_recording", "wing_overlaps"]
+__all__ = ["STATUSES", "TrackConfig", "TrackResult", "track_recording"]
 
 STATUSES = ("ok", "poor_fit", "predicted", "lost")
 
@@ -643,32 +643,12 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
     return flip_result(result, cfg.flip)
 
 
-def wing_overlaps(model: FlyModel, x: np.ndarray, cameras, targets) -> dict[str, float]:
-    """Per wing, how well its silhouettes at state x fit the images: the IoU, pooled over
-    the views, of its pixels off the body (model's or image's) and the appendage pixels
-    (foreground off the body) that the other wing leaves uncovered."""
-    masks = part_masks(model, x, cameras, targets)
-    out = {}
-    for side, other in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
-        inter = union = 0
-        for m, t in zip(masks, targets, strict=True):
-            if m is None:
-                continue
-            off = ~(m["body"] | m["head"] | (t.body > 0.5))
-            free = (t.fg > 0.5) & off & ~m[other]
-            wing = m[side] & off
-            inter += np.count_nonzero(wing & free)
-            union += np.count_nonzero(wing | free)
-        out[side] = inter / union if union else float("nan")
-    return out
-
-
 def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, progress=None
                      ) -> TrackResult:
     """Each wing of the track taken, frame by frame, from a second pass that tracks the
     recording backwards from the end of its last run of ``ok`` frames, where that pass's
     frame is ``ok``, its body agrees with the track's and its wing fits the images better
-    (:func:`wing_overlaps`).
+    (``overlap`` of :func:`flytrack.recover.check_wings`).
 
     A wing's rotation about its span is the angle silhouettes settle least, and the
     tracker carries a wrong one through a half-stroke: entered at a stroke reversal, it
@@ -719,8 +699,8 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, pr
                                        read_workers=cfg.read_workers,
                                        process=cfg.segment_process):
         i, j, sides = by_frame[int(k)]
-        mine = wing_overlaps(model, result.state[i], cams, targets)
-        theirs = wing_overlaps(model, back.state[j], cams, targets)
+        mine, theirs = (check_wings(part_masks(model, x, cams, targets), targets).overlap
+                        for x in (result.state[i], back.state[j]))
         for s in sides:
             if theirs[s] > mine[s] or (np.isnan(mine[s]) and np.isfinite(theirs[s])):
                 state[i, WING_SLICES[s]] = back.state[j, WING_SLICES[s]]
