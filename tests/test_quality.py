@@ -157,3 +157,34 @@ def test_flagged_frames_are_marked_in_kinematics_and_strokes(tmp_path, capsys):
         inside = int(s["start_frame"]) <= flagged <= int(s["end_frame"])
         assert int(s["flagged_frames"]) == (1 if inside and s["wing"] == "left" else 0), s
     assert json.loads((out / "summary.json").read_text())["flagged_frames"] == 1
+
+
+def test_a_part_the_border_cuts_in_all_but_one_view_is_flagged():
+    from flytrack.model import FlyModel
+    from flytrack.quality import views_whole
+
+    from helpers import make_rig3
+
+    cams = make_rig3()  # about 10 px a mm at the origin; cameras 1 and 3 see x across,
+    # camera 2 looks along it
+    model = FlyModel(FlyShape())
+    x = np.r_[np.zeros(3), 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 1]
+    assert views_whole(model, x, cams, 2.0) == {"body": 3, "left_wing": 3, "right_wing": 3}
+    edge = x.copy()
+    edge[0] = 33.0  # across the border of the images of cameras 1 and 3
+    assert views_whole(model, edge, cams, 2.0) == {"body": 1, "left_wing": 1,
+                                                   "right_wing": 1}
+    # inside the image but within the margin of its border: not whole either
+    near = x.copy()
+    near[0] = 24.0
+    loose = views_whole(model, near, cams, 0.0)
+    assert views_whole(model, near, cams, 40.0)["body"] < loose["body"]
+
+    ev = _evidence(3, left_wing_views_whole=[3, 1, 2], body_views_whole=[3, 3, 1])
+    out = part_statuses(ev, ["fitted"] * 3)
+    assert out["left_wing_status"] == ["ok", "poor_fit", "ok"]
+    assert out["right_wing_status"] == ["ok", "ok", "ok"]
+    assert out["body_status"] == ["ok", "ok", "poor_fit"]
+    assert out["status"] == ["ok", "poor_fit", "poor_fit"]
+    loose = part_statuses(ev, ["fitted"] * 3, QualityConfig(min_views_whole=1))
+    assert loose["status"] == ["ok"] * 3

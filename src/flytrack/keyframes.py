@@ -222,10 +222,12 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
             f = int(f)
             if f == k or f not in rows or frame_rank(back, i) < frame_rank(*rows[f]):
                 rows[f] = (back, i)
+    from .track import with_cut_flagged
     from .wingflip import flip_result
 
+    cfg = config or TrackConfig()
     merged = merge_results(fwd, rows, keyframes=sorted(anchors))
-    return flip_result(merged, (config or TrackConfig()).flip)
+    return with_cut_flagged(flip_result(merged, cfg.flip), cfg.quality)
 
 
 def _backward_spans(frames: range, keyframes) -> list[tuple[int, int]]:

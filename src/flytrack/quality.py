@@ -15,7 +15,10 @@ and from the motion:
 - ``views_short``: how many views fewer than three (or than the rig's cameras, if fewer)
   the fly was seen in: where only two see it, a wing whose span lies near the plane of
   their two lines of sight (the plane both views' silhouettes of it back-project to) has
-  its stroke position given by its foreshortened length alone.
+  its stroke position given by its foreshortened length alone;
+- ``*_views_whole``: in how many views the part, as fitted, lies whole inside the image
+  (:func:`views_whole`): a part the border cuts in all but one view is seen too little to
+  be measured, whatever its fit (the fly leaving the views).
 
 :func:`part_statuses` turns a track's evidence into per-part statuses and the frame's
 ``status`` (``ok`` only when every part is). Its thresholds (:class:`QualityConfig`) were
@@ -24,15 +27,19 @@ measured on the real-flight and synthetic benchmarks (README, "Quality flags").
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .register import GROUP_INDEX
 
-__all__ = ["EVIDENCE", "PART_STATUS_COLUMNS", "QualityConfig", "frame_evidence",
-           "frame_status", "judge_poses", "part_statuses", "state_evidence"]
+__all__ = ["EVIDENCE", "PART_STATUS_COLUMNS", "QualityConfig", "cut_parts", "flag_cut",
+           "frame_evidence", "frame_status", "judge_poses", "part_statuses", "state_evidence",
+           "tracking_rules", "views_whole"]
+
+#: the model parts each of PARTS3 is drawn with
+_DRAWN = {"body": ("body", "head"), "left_wing": ("left_wing",), "right_wing": ("right_wing",)}
 
 PARTS3 = ("body", "left_wing", "right_wing")
 PART_STATUS_COLUMNS = ("body_status", "left_wing_status", "right_wing_status")
@@ -41,6 +48,7 @@ EVIDENCE = (
     "body_residual_px", "left_wing_residual_px", "right_wing_residual_px",
     "body_edges", "left_wing_edges", "right_wing_edges", "uncovered",
     "body_rate_deg_s", "left_wing_speed_deg_s", "right_wing_speed_deg_s", "views_short",
+    "body_views_whole", "left_wing_views_whole", "right_wing_views_whole",
 )
 
 
@@ -49,12 +57,28 @@ def _turn_deg(qa: np.ndarray, qb: np.ndarray) -> float:
                             .magnitude()))
 
 
+def views_whole(model, x: np.ndarray, cameras, margin_px: float) -> dict[str, int]:
+    """Per part (body with head, each wing): the number of views in which all of the part's
+    surface points at state x lie in front of the camera and inside the image, at least
+    ``margin_px`` from its border (where the registration matches no edge)."""
+    out = {}
+    for p, drawn in _DRAWN.items():
+        X = np.concatenate([model.world_rings(x, d).reshape(-1, 3) for d in drawn])
+        out[p] = sum(int(np.all(cam.depth(X) > 0)
+                         and np.all(cam.in_image(cam.project(X), margin_px)))
+                     for cam in cameras)
+    return out
+
+
 def frame_evidence(x: np.ndarray, prev: np.ndarray | None, dt: float, targets, masks,
-                   corr, max_points_per_group: int) -> dict[str, float]:
+                   corr, max_points_per_group: int, whole: dict | None = None
+                   ) -> dict[str, float]:
     """The evidence (``EVIDENCE``) of one frame's fit at state x; ``masks`` the part masks
     of x (recover.part_masks), ``corr`` its correspondences, ``prev`` the previous frame's
-    state (None on the first)."""
+    state (None on the first), ``whole`` its :func:`views_whole` (None: not known)."""
     out = dict.fromkeys(EVIDENCE, np.nan)
+    for p, n in (whole or {}).items():
+        out[f"{p}_views_whole"] = float(n)
     hits = {"body": 0, "left_wing": 0, "right_wing": 0}
     sizes = dict.fromkeys(hits, 0)
     rec_hit = rec_n = app_n = app_free = 0
@@ -112,7 +136,8 @@ def state_evidence(model, x: np.ndarray, prev: np.ndarray | None, dt: float, cam
 
     masks = part_masks(model, x, cameras, targets)
     corr = register(model, x, cameras, targets, register_cfg)
-    ev = frame_evidence(x, prev, dt, targets, masks, corr, register_cfg.max_points_per_group)
+    ev = frame_evidence(x, prev, dt, targets, masks, corr, register_cfg.max_points_per_group,
+                        views_whole(model, x, cameras, register_cfg.border_px))
     rpx = mean_residual_px(model, x, corr) if len(corr) else float("nan")
     return ev, corr, masks, rpx
 
@@ -127,7 +152,8 @@ class QualityConfig:
     than ``max_uncovered`` of the appendage pixels are covered by neither wing, the wing
     that explains less of them (the lower precision, or any below ``doubt_precision``).
     Both wings are flagged in a frame seen in fewer than three views of a rig of three or
-    more (``flag_views_short``; see ``views_short``).
+    more (``flag_views_short``; see ``views_short``). A part (body or wing) is flagged when
+    it lies whole inside fewer than ``min_views_whole`` of the images (``*_views_whole``).
     The body is flagged when both wings are, when more than ``max_uncovered_body`` of the
     appendage pixels are uncovered, or when it turned faster than ``max_body_rate_deg_s``
     (above the tracker's own bound, TrackConfig.max_body_rate_deg_s: fires only without it).
@@ -143,6 +169,7 @@ class QualityConfig:
     max_uncovered_body: float = 0.6
     max_body_rate_deg_s: float = 3.5e4
     flag_views_short: bool = True
+    min_views_whole: int = 2
 
 
 def part_statuses(evidence: dict[str, np.ndarray], status: list[str],
@@ -165,15 +192,16 @@ def part_statuses(evidence: dict[str, np.ndarray], status: list[str],
     unc = get("uncovered", 0.0)
     short = get("views_short", 0.0) > 0 if cfg.flag_views_short else np.zeros(n, bool)
     prec = {s: get(f"{s}_precision", 1.0) for s in ("left_wing", "right_wing")}
+    cut = cut_parts(evidence, n, cfg)
     bad = {}
     for side, other in (("left_wing", "right_wing"), ("right_wing", "left_wing")):
         doubt = (prec[side] <= prec[other]) | (prec[side] < cfg.doubt_precision)
         bad[side] = ((prec[side] < cfg.min_wing_precision)
                      | (get(f"{side}_edges", 1.0) < cfg.min_wing_edges)
                      | (get(f"{side}_speed_deg_s", 0.0) > cfg.max_wing_speed_deg_s)
-                     | ((unc > cfg.max_uncovered) & doubt) | short)
+                     | ((unc > cfg.max_uncovered) & doubt) | short | cut[side])
     bad["body"] = ((bad["left_wing"] & bad["right_wing"]) | (unc > cfg.max_uncovered_body)
-                   | (get("body_rate_deg_s", 0.0) > cfg.max_body_rate_deg_s))
+                   | (get("body_rate_deg_s", 0.0) > cfg.max_body_rate_deg_s) | cut["body"])
     out = {}
     fitted = np.array([s in ("ok", "poor_fit", "fitted") for s in status], bool)
     for p, col in zip(PARTS3, PART_STATUS_COLUMNS, strict=True):
@@ -183,6 +211,48 @@ def part_statuses(evidence: dict[str, np.ndarray], status: list[str],
                                                   for c in PART_STATUS_COLUMNS) else "poor_fit")
                      for i, (s, f) in enumerate(zip(status, fitted, strict=True))]
     return out
+
+
+def cut_parts(evidence: dict[str, np.ndarray], n: int, cfg: QualityConfig
+              ) -> dict[str, np.ndarray]:
+    """Per part, True where it lies whole in fewer than ``cfg.min_views_whole`` images
+    (evidence ``*_views_whole``; unknown: not cut)."""
+    out = {}
+    for p in PARTS3:
+        v = np.asarray(evidence.get(f"{p}_views_whole", np.full(n, np.nan)), float)
+        out[p] = np.where(np.isfinite(v), v, np.inf) < cfg.min_views_whole
+    return out
+
+
+def tracking_rules(cfg: QualityConfig) -> QualityConfig:
+    """The rules the tracker's own decisions use (when to search for a lost fly, where a
+    pass starts, which wing to keep): a part the border cuts is judged on its fit, and
+    flagged only in the result (``flag_cut``)."""
+    return replace(cfg, min_views_whole=0)
+
+
+def flag_cut(evidence: dict[str, np.ndarray], parts: dict[str, list[str]], status: list[str],
+             cfg: QualityConfig, keep=()) -> tuple[dict[str, list[str]], list[str]]:
+    """Part statuses and frame statuses with each part that ``cut_parts`` finds flagged
+    (``poor_fit``; the body too where both wings then are), except in frames ``keep`` (row
+    indices: poses set by hand) and frames not fitted."""
+    n = len(status)
+    cut = cut_parts(evidence, n, cfg)
+    parts = {c: list(v) for c, v in parts.items()}
+    status = list(status)
+    keep = set(keep)
+    wing_cols = PART_STATUS_COLUMNS[1:]
+    for i in range(n):
+        if i in keep or status[i] not in ("ok", "poor_fit"):
+            continue
+        for p, col in zip(PARTS3, PART_STATUS_COLUMNS, strict=True):
+            if cut[p][i]:
+                parts[col][i] = "poor_fit"
+        if all(parts[c][i] != "ok" for c in wing_cols):
+            parts["body_status"][i] = "poor_fit"
+        if any(parts[c][i] != "ok" for c in PART_STATUS_COLUMNS):
+            status[i] = "poor_fit"
+    return parts, status
 
 
 def frame_status(evidence: dict[str, float], status: str = "fitted",

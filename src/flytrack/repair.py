@@ -111,7 +111,7 @@ def _search(rec, frames, model, segs, track_cfg, near=None, near_deg=180.0):
     ``near``, ``near_deg``: the body is sought within that reach of ``near``'s only."""
     from .autoinit import AutoInitConfig, auto_initialize
     from .pipeline import segmented_frames
-    from .quality import frame_status, state_evidence
+    from .quality import frame_status, state_evidence, tracking_rules
 
     # the start's own judgement is left to the quality rules, which know the track's fly
     acfg = AutoInitConfig(fit_shape=False, keep_scale=True, min_iou=0.0, max_residual_px=1e3,
@@ -132,7 +132,7 @@ def _search(rec, frames, model, segs, track_cfg, near=None, near_deg=180.0):
             continue
         x = found.state
         ev = state_evidence(model, x, None, 1.0 / rec.fps, rec.cameras, targets, rc)[0]
-        out[k] = x if frame_status(ev, cfg=track_cfg.quality) == "ok" else None
+        out[k] = x if frame_status(ev, cfg=tracking_rules(track_cfg.quality)) == "ok" else None
     return out
 
 

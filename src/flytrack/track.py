@@ -32,10 +32,13 @@ from .quality import (
     EVIDENCE,
     PART_STATUS_COLUMNS,
     QualityConfig,
+    flag_cut,
     frame_evidence,
     frame_status,
     part_statuses,
     state_evidence,
+    tracking_rules,
+    views_whole,
 )
 from .recover import (
     RecoverConfig,
@@ -120,11 +123,12 @@ class TrackConfig:
 
     def one_pass(self) -> TrackConfig:
         """These options for one pass of a larger track (the repair's, the two ways from a
-        later start): no repair of its own, no turn-over, which the whole track gets once,
-        and the wings' outline as the track has it."""
+        later start): no repair of its own, no turn-over and no flags for parts cut by the
+        border, which the whole track gets once, and the wings' outline as the track has
+        it."""
         return replace(self, repair=replace(self.repair, enabled=False),
                        flip=replace(self.flip, enabled=False), fit_wings=False,
-                       both_ways=False)
+                       both_ways=False, quality=tracking_rules(self.quality))
 
 
 @dataclass
@@ -415,6 +419,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     cfg = config or TrackConfig()
     frames = frames if frames is not None else range(rec.first_frame, rec.n_frames)
     forward = getattr(frames, "step", 1) > 0
+    rules = tracking_rules(cfg.quality)  # the result's own: _finish
     pristine = segmenters if segmenters is not None else make_segmenters(rec, cfg.segment)
     if (initial is None and not anchors and forward and len(frames) > 1
             and (rec.init_points is None or cfg.auto_init)):
@@ -575,14 +580,15 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 rpx = upd.residual_px
                 ev = frame_evidence(x, states[-1] if len(states) > hist_start else None, dt,
                                     targets, masks, upd.corr,
-                                    cfg.register.max_points_per_group)
+                                    cfg.register.max_points_per_group,
+                                    views_whole(model, x, cams, cfg.register.border_px))
                 st = "fitted"  # ok or poor_fit: part_statuses decides from the evidence
             for c, why in unusable_views(model, x, cams, targets):
                 view_notes.append({"camera": rec.camera_names[c], "frame": int(k), "why": why})
             timing["quality"] += time.perf_counter() - t3
             keep(k, x, P, rpx, nc, iou, st, upd.iterations, prior_used, ev)
             # the frame judged as the track will judge it, where something asks
-            judged = (frame_status(ev, st, cfg.quality)
+            judged = (frame_status(ev, st, rules)
                       if stop is not None or wing_frames is not None else None)
             if (wing_frames is not None and judged == "ok"
                     and len(states) % cfg.fit_wings_stride == 0):
@@ -603,7 +609,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             raise
         message = f"stopped after frame {done[-1]}: {exc}"
     ev = {n: np.array([e[n] for e in evidence], float) for n in EVIDENCE}
-    flags = part_statuses(ev, status, cfg.quality)
+    flags = part_statuses(ev, status, rules)
     for i, k in enumerate(done):
         if anchors is not None and k in anchors:  # a pose set by hand is ok as set
             for c in ("status", *PART_STATUS_COLUMNS):
@@ -626,8 +632,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
 
 def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress, segs
             ) -> TrackResult:
-    """A forward track's flagged runs repaired (repair.py) and its wings' turn-over about
-    the span resolved (wingflip.py)."""
+    """A forward track's flagged runs repaired (repair.py), its wings' turn-over about
+    the span resolved (wingflip.py) and its parts cut by the border flagged."""
     if getattr(frames, "step", 1) < 0:
         return result
     if cfg.repair.enabled and not result.message and result.n > 1:
@@ -640,7 +646,16 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
         t0 = time.perf_counter()
         result = _wings_both_ways(rec, result, prior, cfg, segs, progress)
         result.timing["both ways"] = time.perf_counter() - t0
-    return flip_result(result, cfg.flip)
+    return with_cut_flagged(flip_result(result, cfg.flip), cfg.quality)
+
+
+def with_cut_flagged(result: TrackResult, qcfg: QualityConfig) -> TrackResult:
+    """The track with each part that lies whole in too few images flagged
+    (quality.flag_cut), as its result says; its passes judged such parts on their fit."""
+    rows = {int(f): i for i, f in enumerate(result.frames)}
+    keep = [rows[int(k)] for k in result.keyframes if int(k) in rows]
+    parts, status = flag_cut(result.evidence, result.part_status, result.status, qcfg, keep)
+    return replace(result, part_status=parts, status=status)
 
 
 def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, progress=None
