@@ -142,6 +142,13 @@ def score(track_dir: Path, rec_dir: Path, body_length: float) -> dict:
     out["right_flagged"] = int((~wrong & in_view & flagged).sum())
     out["in_view"] = int(in_view.sum())
     out["wrong_whole"] = int((wrong & in_whole).sum())
+    # the bias-removed r.m.s. again over those frames only: how the tracker does where it
+    # sees the whole fly (the other frames are flagged, quality.py)
+    out["whole"] = {"frames": int(in_whole.sum()),
+                    "roll": _rms(_unbiased(err["roll_deg"][in_whole]))}
+    for q in ("stroke", "deviation", "aoa"):
+        out["whole"][q] = _rms(np.concatenate([_unbiased(err[f"{s}_{q}_deg"][in_whole])
+                                               for s in ("left", "right")]))
     return out
 
 
@@ -167,6 +174,7 @@ def run(flight: Path, seed: int, init: str, prior, tmp: Path, views) -> dict:
     iou = np.asarray(result.iou, float)
     res["iou"] = float(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan")
     res["status"] = dict(Counter(result.status))
+    res.update(flight=flight.name, seed=seed, init=init)
     return res
 
 
@@ -231,6 +239,14 @@ def main() -> None:
               "(not cut by an image's border) in at least two views (column whole)")
         print("flagged column: wrong frames flagged / right frames flagged (in >= 2 views)")
         print(flag_line([r["flags"] for r in summary]) + " (every frame)")
+        print("bias-removed r.m.s. over the frames where every part of the fly is whole in at "
+              "least two views:")
+        print(f"{'flight':8s} {'seed':>4s} {'init':6s} {'frames':>6s} {'roll':>5s} "
+              f"{'stroke':>6s} {'deviat':>6s} {'aoa':>5s}")
+        for r in summary:
+            w = r["whole"]
+            print(f"{r['flight']:8s} {r['seed']:4d} {r['init']:6s} {w['frames']:6d} "
+                  f"{w['roll']:5.1f} {w['stroke']:6.1f} {w['deviation']:6.1f} {w['aoa']:5.1f}")
 
 
 if __name__ == "__main__":

@@ -575,3 +575,47 @@ def test_the_wings_chord_profile_is_fitted_to_the_fly_while_tracking(flight_reco
     kept = track_recording(rec, prior=default_database(), shape=start,
                            config=TrackConfig(fit_wings=False), frames=range(0, 12))
     assert centroid(kept.shape) == pytest.approx(centroid(start), abs=1e-9)
+
+
+def test_a_backward_pass_that_loses_the_fly_starts_again_from_the_track(flight_recording,
+                                                                         monkeypatch):
+    import flytrack.track as T
+    from flytrack.segment import make_segmenters
+    from flytrack.track import _backward_pass, _bodies_agree
+
+    rec = load_recording(flight_recording)
+    prior = default_database()
+    one = track_recording(rec, prior=prior, config=TrackConfig(both_ways=False))
+    assert all(s == "ok" for s in one.status[30:])
+    # the pass's start, the track's last frame, given a body turned over 90 deg: the pass
+    # is lost there at once (it cannot turn the body back faster than a fly can)
+    start = one.state.copy()
+    start[-1, 3:7] = (Rotation.from_quat(start[-1, 3:7])
+                      * Rotation.from_euler("x", 90, degrees=True)).as_quat()
+    bad = replace(one, state=start)
+    calls = []
+    real = T.track_recording
+
+    def spy(rec, **kw):
+        calls.append((kw["frames"][0], kw["initial"].copy()))
+        return real(rec, **kw)
+
+    monkeypatch.setattr(T, "track_recording", spy)
+    cfg = TrackConfig()
+    length = one.shape.head_tip[0] - one.shape.tail[0]
+    back = _backward_pass(rec, bad, one.n - 1, prior, cfg, make_segmenters(rec), length)
+    k_last = int(one.frames[-1])
+    # lost for four frames (the last one's and three more), then from the track again
+    assert [k for k, _ in calls[:2]] == [k_last, k_last - cfg.both_ways_restart]
+    assert np.array_equal(calls[1][1], one.state[one.n - 1 - cfg.both_ways_restart])
+    assert list(back.frames) == list(one.frames)  # every frame once, in order
+    agree = [_bodies_agree(back.state[i], one.state[i], cfg, length) for i in range(one.n)]
+    assert not any(agree[-cfg.both_ways_restart:])
+    assert np.mean(agree[:-cfg.both_ways_restart]) > 0.9
+    # never started again: the pass runs to the first frame from the start
+    calls.clear()
+    again = _backward_pass(rec, bad, one.n - 1, prior,
+                           replace(cfg, both_ways_restart=0), make_segmenters(rec), length)
+    assert [k for k, _ in calls] == [k_last]
+    assert np.mean([_bodies_agree(again.state[i], one.state[i], cfg, length)
+                    for i in range(one.n)]) < np.mean(agree)

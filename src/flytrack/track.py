@@ -106,6 +106,9 @@ class TrackConfig:
     both_ways_body_deg: float = 10.0  # where the two passes' bodies agree this well
     both_ways_body_bl: float = 0.12  # and this close (body lengths)
     both_ways_start_run: int = 8  # it starts where the last run of this many ok frames ends
+    # and starts again from the track's pose where its body has disagreed with the track's
+    # for this many frames in a row (0: never)
+    both_ways_restart: int = 4
     # each wing's turn-over about its span resolved over the whole track (wingflip.py)
     flip: FlipConfig = field(default_factory=FlipConfig)
     # no fly turns its body faster than this (real take-offs and escapes: up to about
@@ -658,6 +661,47 @@ def with_cut_flagged(result: TrackResult, qcfg: QualityConfig) -> TrackResult:
     return replace(result, part_status=parts, status=status)
 
 
+def _bodies_agree(a: np.ndarray, b: np.ndarray, cfg: TrackConfig, length: float) -> bool:
+    """Whether two states' bodies agree as the two ways' choice asks (turn and place)."""
+    return (body_turn_deg(a, b) <= cfg.both_ways_body_deg
+            and np.linalg.norm(a[:3] - b[:3]) <= cfg.both_ways_body_bl * length)
+
+
+def _backward_pass(rec, result: TrackResult, last: int, prior, cfg: TrackConfig, segs,
+                   length: float, progress=None) -> TrackResult:
+    """The recording tracked backwards from row ``last`` of the track to its first frame, in
+    frame order. Where the pass's frames have been flagged, and their bodies unlike the
+    track's ``ok`` ones, for ``both_ways_restart`` frames in a row (it lost the fly, and
+    none of its frames there could be chosen), it starts again from the track's pose at
+    the next frame."""
+    rows = {int(f): i for i, f in enumerate(result.frames)}
+    k_first = int(result.frames[0])
+    rev = None if prior is None else prior.reversed()
+    pieces = {}
+    start = last
+    while True:
+        k_start = int(result.frames[start])
+        run = [0]
+
+        def lost(k, x, status, run=run):
+            i = rows.get(int(k))
+            gone = (i is not None and status != "ok" and result.status[i] == "ok"
+                    and not _bodies_agree(x, result.state[i], cfg, length))
+            run[0] = run[0] + 1 if gone else 0
+            return run[0] >= cfg.both_ways_restart
+
+        part = track_recording(rec, frames=range(k_start, k_first - 1, -1), prior=rev,
+                               config=cfg.one_pass(), shape=result.shape,
+                               initial=result.state[start], segmenters=segs,
+                               progress=progress, stop=lost if cfg.both_ways_restart else None)
+        pieces.update(frame_rows(part))
+        k_end = int(part.frames[-1]) if part.n else k_start
+        nxt = rows.get(k_end - 1)
+        if part.message or k_end <= k_first or nxt is None or part.n == 0:
+            return merge_results(part, pieces) if pieces else part
+        start = nxt
+
+
 def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, progress=None
                      ) -> TrackResult:
     """Each wing of the track taken, frame by frame, from a second pass that tracks the
@@ -680,23 +724,17 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, pr
     last = int((long or runs)[-1][1]) - 1
     if last == 0:
         return result
-    k_last, k_first = int(result.frames[last]), int(result.frames[0])
-    back = track_recording(rec, frames=range(k_last, k_first - 1, -1),
-                           prior=None if prior is None else prior.reversed(),
-                           config=cfg.one_pass(), shape=result.shape,
-                           initial=result.state[last], segmenters=segs, progress=progress)
+    length = result.shape.head_tip[0] - result.shape.tail[0]
+    back = _backward_pass(rec, result, last, prior, cfg, segs, length, progress)
     # in frame order, its own wings' turn-over resolved (a turned-over wing's silhouettes
     # are the same: the images could not choose between the two)
-    back = flip_result(merge_results(back, frame_rows(back)), cfg.flip)
+    back = flip_result(back, cfg.flip)
     row = {int(f): i for i, f in enumerate(back.frames)}
-    length = result.shape.head_tip[0] - result.shape.tail[0]
     cands = []
     for i, k in enumerate(result.frames):
         j = row.get(int(k))
         if (j is None or back.status[j] != "ok" or result.status[i] in ("predicted", "lost")
-                or body_turn_deg(result.state[i], back.state[j]) > cfg.both_ways_body_deg
-                or np.linalg.norm(result.state[i, :3] - back.state[j, :3])
-                > cfg.both_ways_body_bl * length):
+                or not _bodies_agree(result.state[i], back.state[j], cfg, length)):
             continue
         sides = [s for s in WING_SIDES if back.part_status[f"{s}_status"][j] == "ok"
                  and np.any(result.state[i, WING_SLICES[s]] != back.state[j, WING_SLICES[s]])]
