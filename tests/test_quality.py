@@ -17,8 +17,10 @@ from flytrack.quality import (
     EVIDENCE,
     PART_STATUS_COLUMNS,
     QualityConfig,
+    flag_cut,
     judge_poses,
     part_statuses,
+    tracking_rules,
 )
 
 from helpers import run_cli
@@ -159,9 +161,9 @@ def test_flagged_frames_are_marked_in_kinematics_and_strokes(tmp_path, capsys):
     assert json.loads((out / "summary.json").read_text())["flagged_frames"] == 1
 
 
-def test_a_part_the_border_cuts_in_all_but_one_view_is_flagged():
+def test_a_part_the_border_cuts_in_two_views_is_flagged():
     from flytrack.model import FlyModel
-    from flytrack.quality import views_whole
+    from flytrack.quality import views_cut
 
     from helpers import make_rig3
 
@@ -169,22 +171,31 @@ def test_a_part_the_border_cuts_in_all_but_one_view_is_flagged():
     # camera 2 looks along it
     model = FlyModel(FlyShape())
     x = np.r_[np.zeros(3), 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 1]
-    assert views_whole(model, x, cams, 2.0) == {"body": 3, "left_wing": 3, "right_wing": 3}
+    assert views_cut(model, x, cams, 2.0) == {"body": 0, "left_wing": 0, "right_wing": 0}
     edge = x.copy()
     edge[0] = 33.0  # across the border of the images of cameras 1 and 3
-    assert views_whole(model, edge, cams, 2.0) == {"body": 1, "left_wing": 1,
-                                                   "right_wing": 1}
+    assert views_cut(model, edge, cams, 2.0) == {"body": 2, "left_wing": 2, "right_wing": 2}
     # inside the image but within the margin of its border: not whole either
     near = x.copy()
     near[0] = 24.0
-    loose = views_whole(model, near, cams, 0.0)
-    assert views_whole(model, near, cams, 40.0)["body"] < loose["body"]
+    assert views_cut(model, near, cams, 40.0)["body"] > views_cut(model, near, cams, 0.0)["body"]
 
-    ev = _evidence(3, left_wing_views_whole=[3, 1, 2], body_views_whole=[3, 3, 1])
-    out = part_statuses(ev, ["fitted"] * 3)
-    assert out["left_wing_status"] == ["ok", "poor_fit", "ok"]
-    assert out["right_wing_status"] == ["ok", "ok", "ok"]
-    assert out["body_status"] == ["ok", "ok", "poor_fit"]
-    assert out["status"] == ["ok", "poor_fit", "poor_fit"]
-    loose = part_statuses(ev, ["fitted"] * 3, QualityConfig(min_views_whole=1))
-    assert loose["status"] == ["ok"] * 3
+    ev = _evidence(4, left_wing_views_cut=[0, 2, 1, 0], body_views_cut=[0, 0, 0, 3])
+    out = part_statuses(ev, ["fitted"] * 4)
+    assert out["left_wing_status"] == ["ok", "poor_fit", "ok", "ok"]
+    assert out["right_wing_status"] == ["ok"] * 4
+    assert out["body_status"] == ["ok", "ok", "ok", "poor_fit"]
+    assert out["status"] == ["ok", "poor_fit", "ok", "poor_fit"]
+    for never in (QualityConfig(max_views_cut=None), tracking_rules(QualityConfig())):
+        assert part_statuses(ev, ["fitted"] * 4, never)["status"] == ["ok"] * 4
+    # the result's flags: the cut parts flagged, the body too where both wings are, a pose
+    # set by hand and a frame not fitted kept
+    ev = _evidence(4, left_wing_views_cut=[2, 2, 2, 0], right_wing_views_cut=[2, 0, 2, 0])
+    parts = {c: ["ok"] * 4 for c in PART_STATUS_COLUMNS}
+    parts["body_status"][3] = "predicted"
+    flagged, status = flag_cut(ev, parts, ["ok", "ok", "ok", "predicted"], QualityConfig(),
+                               keep=[2])
+    assert status == ["poor_fit", "poor_fit", "ok", "predicted"]
+    assert flagged["body_status"] == ["poor_fit", "ok", "ok", "predicted"]
+    assert flagged["left_wing_status"] == ["poor_fit", "poor_fit", "ok", "ok"]
+    assert flagged["right_wing_status"] == ["poor_fit", "ok", "ok", "ok"]

@@ -16,9 +16,9 @@ and from the motion:
   the fly was seen in: where only two see it, a wing whose span lies near the plane of
   their two lines of sight (the plane both views' silhouettes of it back-project to) has
   its stroke position given by its foreshortened length alone;
-- ``*_views_whole``: in how many views the part, as fitted, lies whole inside the image
-  (:func:`views_whole`): a part the border cuts in all but one view is seen too little to
-  be measured, whatever its fit (the fly leaving the views).
+- ``*_views_cut``: in how many views the part, as fitted, does not lie whole inside the
+  image (:func:`views_cut`): a part the border cuts in two views of three (or in both of
+  two) is seen too little to be measured, whatever its fit (the fly leaving the views).
 
 :func:`part_statuses` turns a track's evidence into per-part statuses and the frame's
 ``status`` (``ok`` only when every part is). Its thresholds (:class:`QualityConfig`) were
@@ -36,7 +36,7 @@ from .register import GROUP_INDEX
 
 __all__ = ["EVIDENCE", "PART_STATUS_COLUMNS", "QualityConfig", "cut_parts", "flag_cut",
            "frame_evidence", "frame_status", "judge_poses", "part_statuses", "state_evidence",
-           "tracking_rules", "views_whole"]
+           "tracking_rules", "views_cut"]
 
 #: the model parts each of PARTS3 is drawn with
 _DRAWN = {"body": ("body", "head"), "left_wing": ("left_wing",), "right_wing": ("right_wing",)}
@@ -48,7 +48,7 @@ EVIDENCE = (
     "body_residual_px", "left_wing_residual_px", "right_wing_residual_px",
     "body_edges", "left_wing_edges", "right_wing_edges", "uncovered",
     "body_rate_deg_s", "left_wing_speed_deg_s", "right_wing_speed_deg_s", "views_short",
-    "body_views_whole", "left_wing_views_whole", "right_wing_views_whole",
+    "body_views_cut", "left_wing_views_cut", "right_wing_views_cut",
 )
 
 
@@ -57,28 +57,28 @@ def _turn_deg(qa: np.ndarray, qb: np.ndarray) -> float:
                             .magnitude()))
 
 
-def views_whole(model, x: np.ndarray, cameras, margin_px: float) -> dict[str, int]:
-    """Per part (body with head, each wing): the number of views in which all of the part's
-    surface points at state x lie in front of the camera and inside the image, at least
-    ``margin_px`` from its border (where the registration matches no edge)."""
+def views_cut(model, x: np.ndarray, cameras, margin_px: float) -> dict[str, int]:
+    """Per part (body with head, each wing): the number of views in which the part at
+    state x is not whole: some of its surface points lie behind the camera, outside the
+    image or within ``margin_px`` of its border (where the registration matches no edge)."""
     out = {}
     for p, drawn in _DRAWN.items():
         X = np.concatenate([model.world_rings(x, d).reshape(-1, 3) for d in drawn])
-        out[p] = sum(int(np.all(cam.depth(X) > 0)
-                         and np.all(cam.in_image(cam.project(X), margin_px)))
+        out[p] = sum(int(not (np.all(cam.depth(X) > 0)
+                              and np.all(cam.in_image(cam.project(X), margin_px))))
                      for cam in cameras)
     return out
 
 
 def frame_evidence(x: np.ndarray, prev: np.ndarray | None, dt: float, targets, masks,
-                   corr, max_points_per_group: int, whole: dict | None = None
+                   corr, max_points_per_group: int, cut: dict | None = None
                    ) -> dict[str, float]:
     """The evidence (``EVIDENCE``) of one frame's fit at state x; ``masks`` the part masks
     of x (recover.part_masks), ``corr`` its correspondences, ``prev`` the previous frame's
-    state (None on the first), ``whole`` its :func:`views_whole` (None: not known)."""
+    state (None on the first), ``cut`` its :func:`views_cut` (None: not known)."""
     out = dict.fromkeys(EVIDENCE, np.nan)
-    for p, n in (whole or {}).items():
-        out[f"{p}_views_whole"] = float(n)
+    for p, n in (cut or {}).items():
+        out[f"{p}_views_cut"] = float(n)
     hits = {"body": 0, "left_wing": 0, "right_wing": 0}
     sizes = dict.fromkeys(hits, 0)
     rec_hit = rec_n = app_n = app_free = 0
@@ -137,7 +137,7 @@ def state_evidence(model, x: np.ndarray, prev: np.ndarray | None, dt: float, cam
     masks = part_masks(model, x, cameras, targets)
     corr = register(model, x, cameras, targets, register_cfg)
     ev = frame_evidence(x, prev, dt, targets, masks, corr, register_cfg.max_points_per_group,
-                        views_whole(model, x, cameras, register_cfg.border_px))
+                        views_cut(model, x, cameras, register_cfg.border_px))
     rpx = mean_residual_px(model, x, corr) if len(corr) else float("nan")
     return ev, corr, masks, rpx
 
@@ -153,7 +153,8 @@ class QualityConfig:
     that explains less of them (the lower precision, or any below ``doubt_precision``).
     Both wings are flagged in a frame seen in fewer than three views of a rig of three or
     more (``flag_views_short``; see ``views_short``). A part (body or wing) is flagged when
-    it lies whole inside fewer than ``min_views_whole`` of the images (``*_views_whole``).
+    it is not whole inside more than ``max_views_cut`` of the images (``*_views_cut``; None:
+    never).
     The body is flagged when both wings are, when more than ``max_uncovered_body`` of the
     appendage pixels are uncovered, or when it turned faster than ``max_body_rate_deg_s``
     (above the tracker's own bound, TrackConfig.max_body_rate_deg_s: fires only without it).
@@ -169,7 +170,7 @@ class QualityConfig:
     max_uncovered_body: float = 0.6
     max_body_rate_deg_s: float = 3.5e4
     flag_views_short: bool = True
-    min_views_whole: int = 2
+    max_views_cut: int | None = 1
 
 
 def part_statuses(evidence: dict[str, np.ndarray], status: list[str],
@@ -215,12 +216,13 @@ def part_statuses(evidence: dict[str, np.ndarray], status: list[str],
 
 def cut_parts(evidence: dict[str, np.ndarray], n: int, cfg: QualityConfig
               ) -> dict[str, np.ndarray]:
-    """Per part, True where it lies whole in fewer than ``cfg.min_views_whole`` images
-    (evidence ``*_views_whole``; unknown: not cut)."""
+    """Per part, True where it is not whole in more than ``cfg.max_views_cut`` images
+    (evidence ``*_views_cut``; unknown: not cut)."""
     out = {}
     for p in PARTS3:
-        v = np.asarray(evidence.get(f"{p}_views_whole", np.full(n, np.nan)), float)
-        out[p] = np.where(np.isfinite(v), v, np.inf) < cfg.min_views_whole
+        v = np.asarray(evidence.get(f"{p}_views_cut", np.full(n, np.nan)), float)
+        limit = np.inf if cfg.max_views_cut is None else cfg.max_views_cut
+        out[p] = np.where(np.isfinite(v), v, 0.0) > limit
     return out
 
 
@@ -228,7 +230,7 @@ def tracking_rules(cfg: QualityConfig) -> QualityConfig:
     """The rules the tracker's own decisions use (when to search for a lost fly, where a
     pass starts, which wing to keep): a part the border cuts is judged on its fit, and
     flagged only in the result (``flag_cut``)."""
-    return replace(cfg, min_views_whole=0)
+    return replace(cfg, max_views_cut=None)
 
 
 def flag_cut(evidence: dict[str, np.ndarray], parts: dict[str, list[str]], status: list[str],

@@ -38,7 +38,7 @@ from .quality import (
     part_statuses,
     state_evidence,
     tracking_rules,
-    views_whole,
+    views_cut,
 )
 from .recover import (
     RecoverConfig,
@@ -584,7 +584,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 ev = frame_evidence(x, states[-1] if len(states) > hist_start else None, dt,
                                     targets, masks, upd.corr,
                                     cfg.register.max_points_per_group,
-                                    views_whole(model, x, cams, cfg.register.border_px))
+                                    views_cut(model, x, cams, cfg.register.border_px))
                 st = "fitted"  # ok or poor_fit: part_statuses decides from the evidence
             for c, why in unusable_views(model, x, cams, targets):
                 view_notes.append({"camera": rec.camera_names[c], "frame": int(k), "why": why})
