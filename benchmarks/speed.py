@@ -1,6 +1,6 @@
 """End-to-end tracking speed: frames read, segmentation, prediction, registration + SPKF.
 
-Run: python benchmarks/speed.py [--frames 300] [--repeats 2]
+Run: python benchmarks/speed.py [--frames 300] [--repeats 2] [--one-way]
 
 Tracks a synthetic voluntary take-off (3 cameras, 512 x 512, PNG frames on disk, read
 and segmented ahead in threads) and prints frames/s and the time per frame of each stage:
@@ -19,7 +19,7 @@ import numpy as np
 from flytrack.io import load_recording
 from flytrack.prior import default_database
 from flytrack.synth import SynthConfig, synthesize
-from flytrack.track import track_recording
+from flytrack.track import TrackConfig, track_recording
 
 
 def machine_reference() -> float:
@@ -41,7 +41,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--seed", type=int, default=9501)
+    ap.add_argument("--one-way", action="store_true", help="track forward only (as --one-way)")
     args = ap.parse_args()
+    config = TrackConfig(both_ways=not args.one_way)
     with tempfile.TemporaryDirectory() as tmp:
         rec_dir = Path(tmp) / "rec"
         synthesize(rec_dir, SynthConfig(frames=args.frames, seed=args.seed, masks=False))
@@ -50,13 +52,14 @@ def main() -> None:
         for _ in range(args.repeats):
             rec = load_recording(rec_dir)
             t0 = time.perf_counter()
-            r = track_recording(rec, prior=prior)
+            r = track_recording(rec, prior=prior, config=config)
             dt = time.perf_counter() - t0
             if best is None or dt < best[0]:
                 best = (dt, r)
     dt, r = best
     ref = machine_reference()
-    print(f"track: {r.n} frames, 3 cameras, 512 x 512 PNG: {dt:.1f} s, {r.n / dt:.1f} frames/s "
+    print(f"track{' (forward only)' if args.one_way else ''}: {r.n} frames, 3 cameras, "
+          f"512 x 512 PNG: {dt:.1f} s, {r.n / dt:.1f} frames/s "
           f"(best of {args.repeats}); mean iterations {r.iterations.mean():.2f}")
     print(f"{'stage (tracker thread)':26s} {'ms/frame':>9s}")
     main = {k: v for k, v in r.timing.items() if k != "segment"}

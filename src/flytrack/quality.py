@@ -61,12 +61,16 @@ def views_cut(model, x: np.ndarray, cameras, margin_px: float) -> dict[str, int]
     """Per part (body with head, each wing): the number of views in which the part at
     state x is not whole: some of its surface points lie behind the camera, outside the
     image or within ``margin_px`` of its border (where the registration matches no edge)."""
-    out = {}
-    for p, drawn in _DRAWN.items():
-        X = np.concatenate([model.world_rings(x, d).reshape(-1, 3) for d in drawn])
-        out[p] = sum(int(not (np.all(cam.depth(X) > 0)
-                              and np.all(cam.in_image(cam.project(X), margin_px))))
-                     for cam in cameras)
+    pts = {p: np.concatenate([model.world_rings(x, d).reshape(-1, 3) for d in drawn])
+           for p, drawn in _DRAWN.items()}
+    ends = np.cumsum([len(v) for v in pts.values()])
+    X = np.concatenate(list(pts.values()))
+    out = dict.fromkeys(pts, 0)
+    for cam in cameras:  # one projection a view, then each part's share of it
+        inside = (cam.depth(X) > 0) & cam.in_image(cam.project(X), margin_px)
+        for p, whole in zip(pts, np.logical_and.reduceat(inside, np.r_[0, ends[:-1]]),
+                            strict=True):
+            out[p] += int(not whole)
     return out
 
 

@@ -106,8 +106,8 @@ class TrackConfig:
     both_ways_body_deg: float = 10.0  # where the two passes' bodies agree this well
     both_ways_body_bl: float = 0.12  # and this close (body lengths)
     both_ways_start_run: int = 8  # it starts where the last run of this many ok frames ends
-    # and starts again from the track's pose where its body has disagreed with the track's
-    # for this many frames in a row (0: never)
+    # and starts again from the track's pose where its frames have been flagged, their
+    # body unlike the track's ok one, this many frames in a row (it lost the fly; 0: never)
     both_ways_restart: int = 4
     # each wing's turn-over about its span resolved over the whole track (wingflip.py)
     flip: FlipConfig = field(default_factory=FlipConfig)
@@ -422,7 +422,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     cfg = config or TrackConfig()
     frames = frames if frames is not None else range(rec.first_frame, rec.n_frames)
     forward = getattr(frames, "step", 1) > 0
-    rules = tracking_rules(cfg.quality)  # the result's own: _finish
+    rules = tracking_rules(cfg.quality)  # parts cut by the border: flagged in _finish
     pristine = segmenters if segmenters is not None else make_segmenters(rec, cfg.segment)
     if (initial is None and not anchors and forward and len(frames) > 1
             and (rec.init_points is None or cfg.auto_init)):
@@ -653,7 +653,7 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
 
 
 def with_cut_flagged(result: TrackResult, qcfg: QualityConfig) -> TrackResult:
-    """The track with each part that lies whole in too few images flagged
+    """The track with each part that is not whole in too many images flagged
     (quality.flag_cut), as its result says; its passes judged such parts on their fit."""
     rows = {int(f): i for i, f in enumerate(result.frames)}
     keep = [rows[int(k)] for k in result.keyframes if int(k) in rows]
