@@ -619,3 +619,29 @@ def test_a_backward_pass_that_loses_the_fly_starts_again_from_the_track(flight_r
     assert [k for k, _ in calls] == [k_last]
     assert np.mean([_bodies_agree(again.state[i], one.state[i], cfg, length)
                     for i in range(one.n)]) < np.mean(agree)
+
+
+def test_a_pass_that_goes_on_from_earlier_frames_does_not_seek_its_start(flight_recording,
+                                                                         monkeypatch):
+    import flytrack.track as T
+
+    rec = replace(load_recording(flight_recording), init_points=None)  # automatic start
+    truth = read_pose_csv(flight_recording / "truth.csv")
+    sought = []
+
+    def refuse(rec, frames, *a, **k):
+        sought.append(frames[0])
+        raise RecordingError("automatic initialization failed: refused by the test")
+
+    monkeypatch.setattr(T, "_auto_start", refuse)
+    cfg = TrackConfig(both_ways=False, repair=replace(TrackConfig().repair, enabled=False))
+    # the repair's tail pass: tracked on from the frames before it, as the first pass left
+    # them, not started again from the masks (which can fail where the fly leaves)
+    lead = (truth[14:20], np.diag(np.r_[np.full(3, 1e-4), np.full(12, 1e-3)]), 0)
+    on = track_recording(rec, frames=range(20, 30), prior=default_database(), config=cfg,
+                         shape=FlyShape(), lead=lead)
+    assert sought == [] and list(on.frames) == list(range(20, 30))
+    assert np.linalg.norm(on.state[:, :3] - truth[20:30, :3], axis=1).max() < 0.2
+    with pytest.raises(RecordingError, match="refused by the test"):
+        track_recording(rec, frames=range(20, 30), prior=default_database(), config=cfg)
+    assert sought == [20]

@@ -424,7 +424,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     forward = getattr(frames, "step", 1) > 0
     rules = tracking_rules(cfg.quality)  # parts cut by the border: flagged in _finish
     pristine = segmenters if segmenters is not None else make_segmenters(rec, cfg.segment)
-    if (initial is None and not anchors and forward and len(frames) > 1
+    # the start sought in the masks, unless the pose is given or the pass goes on from
+    # frames tracked before (``lead``: the repair's pass after a first pass that stopped)
+    if (initial is None and lead is None and not anchors and forward and len(frames) > 1
             and (rec.init_points is None or cfg.auto_init)):
         k0, initial, shape = _auto_start(rec, frames, shape, cfg, pristine)
         if k0 != frames[0]:
