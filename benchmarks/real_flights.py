@@ -128,10 +128,11 @@ def score(track_dir: Path, rec_dir: Path, body_length: float) -> dict:
                 [m[:, :3].reshape(len(m), -1), m[:, -3:].reshape(len(m), -1),
                  m[:, :, :3].reshape(len(m), -1), m[:, :, -3:].reshape(len(m), -1)], axis=1),
                 axis=1)
-            seen += np.count_nonzero(flat & 1, axis=1) > 20
             for i, bit in enumerate(TRUTH_BITS):
                 shown = np.count_nonzero(flat & bit, axis=1) > 20
                 whole[i] += shown & (edge & bit == 0)
+                if i == 0:  # the body in this view: the fly is
+                    seen += shown
     in_view = seen[frames - frames[0]] >= 2
     in_whole = np.all(whole[:, frames - frames[0]] >= 2, axis=0)
     status = np.genfromtxt(track_dir / "pose.csv", delimiter=",", names=True, dtype=None,

@@ -679,7 +679,7 @@ def _backward_pass(rec, result: TrackResult, last: int, prior, cfg: TrackConfig,
     rows = {int(f): i for i, f in enumerate(result.frames)}
     k_first = int(result.frames[0])
     rev = None if prior is None else prior.reversed()
-    pieces = {}
+    pieces = {}  # frame -> (piece, row)
     start = last
     while True:
         k_start = int(result.frames[start])
@@ -696,12 +696,14 @@ def _backward_pass(rec, result: TrackResult, last: int, prior, cfg: TrackConfig,
                                config=cfg.one_pass(), shape=result.shape,
                                initial=result.state[start], segmenters=segs,
                                progress=progress, stop=lost if cfg.both_ways_restart else None)
+        if not part.n:
+            break
         pieces.update(frame_rows(part))
-        k_end = int(part.frames[-1]) if part.n else k_start
-        nxt = rows.get(k_end - 1)
-        if part.message or k_end <= k_first or nxt is None or part.n == 0:
-            return merge_results(part, pieces) if pieces else part
+        nxt = rows.get(int(part.frames[-1]) - 1)  # None past the first frame
+        if part.message or nxt is None:
+            break
         start = nxt
+    return merge_results(part, pieces) if pieces else part
 
 
 def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, progress=None
