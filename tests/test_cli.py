@@ -267,3 +267,24 @@ def test_track_can_go_forward_only(small_recording, tmp_path, capsys, monkeypatc
         with h5py.File(out / "track.h5") as f:
             assert json.loads(f.attrs["options"])["wings"] == said
     assert seen == [6]  # once, for the run without the flag
+
+
+def test_track_measures_the_body_about_the_clicked_axis_unless_asked(small_recording, tmp_path,
+                                                                     capsys):
+    """By default the body frame is turned to the clicks' head-tail line (track.h5's shape
+    says by how much); --model-axis keeps the model's own axis."""
+    import json
+
+    import h5py
+
+    turns = {}
+    for flag in ([], ["--model-axis"]):
+        out = tmp_path / ("model" if flag else "clicked")
+        code, _, err = run(["track", str(small_recording), "-o", str(out), "--frames", "0:4",
+                            "--one-way", *flag], capsys)
+        assert code == 0, err
+        with h5py.File(out / "track.h5") as f:
+            said = json.loads(f.attrs["options"])["body_axis"]
+            turns[bool(flag)] = json.loads(f.attrs["shape"])["axis_pitch_deg"]
+        assert said.startswith("the model's" if flag else "the clicked head-tail line")
+    assert turns[True] == 0.0 and 0.0 < abs(turns[False]) < 15.0

@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import example, given
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -22,7 +22,12 @@ from flytrack.model import FlyModel, FlyShape, make_state
 from flytrack.prior import MotionDatabase, constant_velocity, default_database, read_pose_csv
 from flytrack.register import frame_targets, register, residuals
 from flytrack.synth import SynthConfig, make_trajectory, synthesize
-from flytrack.track import TrackConfig, track_recording
+from flytrack.track import (
+    TrackConfig,
+    clicked_axis_turn,
+    track_recording,
+    turn_body_frame,
+)
 
 from helpers import model_fly_recording
 
@@ -509,7 +514,9 @@ def test_a_wing_turned_about_its_span_is_taken_from_the_backward_pass(flight_rec
     rec = load_recording(flight_recording)
     truth = read_pose_csv(flight_recording / "truth.csv")
     prior = default_database()
-    one = track_recording(rec, prior=prior, config=TrackConfig(both_ways=False))
+    # in the model's own body frame, as the passes inside the tracker are
+    one = track_recording(rec, prior=prior,
+                          config=TrackConfig(both_ways=False, click_axis_max_deg=None))
     assert "both ways" not in one.timing
     # the left wing turned 60 deg about its span for ten frames, as a pass carries a
     # rotation taken wrong at a reversal through a half-stroke
@@ -645,3 +652,101 @@ def test_a_pass_that_goes_on_from_earlier_frames_does_not_seek_its_start(flight_
     with pytest.raises(RecordingError, match="refused by the test"):
         track_recording(rec, frames=range(20, 30), prior=default_database(), config=cfg)
     assert sought == [20]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-12.0, 12.0), st.integers(0, 10_000))
+def test_turning_the_body_frame_to_the_clicks_leaves_the_model_where_it_is(beta, seed):
+    """The body frame turned to the clicked head-tail line's pitch: every part of the model
+    stays where it was in the world, the clicked line takes the model's own pitch in the
+    new frame, and the covariance follows the (linear) change of the quaternions."""
+    rng = np.random.default_rng(seed)
+    x = np.r_[rng.normal(size=3), Rotation.random(3, random_state=seed).as_quat().ravel()]
+    shape = FlyShape()
+    Rb = Rotation.from_quat(x[3:7])
+    d = shape.head_tip - shape.tail
+    tail = MODEL.landmarks(x)["tail"]
+    head = tail + Rb.apply(Rotation.from_rotvec([0.0, np.deg2rad(beta), 0.0]).apply(d))
+    turn = clicked_axis_turn(x, shape, {"head": head, "tail": tail}, 15.0)
+    assert turn == pytest.approx(beta, abs=1e-6)
+    # a change of the state along the quaternions' unit spheres, and its covariance
+    dx = rng.normal(size=15)
+    for sl in (slice(3, 7), slice(7, 11), slice(11, 15)):
+        dx[sl] -= (dx[sl] @ x[sl]) * x[sl]
+    P = np.outer(dx, dx)
+    x1, turned, P1 = turn_body_frame(x[None], shape, turn, P[None])
+    assert turned.axis_pitch_deg == pytest.approx(-beta, abs=1e-6)
+    before, after = MODEL.world_points(x), FlyModel(turned).world_points(x1[0])
+    for part in before:
+        np.testing.assert_allclose(after[part], before[part], atol=1e-9)
+    v = Rotation.from_quat(x1[0, 3:7]).inv().apply(head - tail)
+    assert np.degrees(np.arctan2(-v[2], v[0])) == pytest.approx(
+        np.degrees(np.arctan2(-d[2], d[0])), abs=1e-6)
+    # the covariance maps as the change does: (f(x + e dx) - f(x)) / e, outer
+    eps = 1e-7
+    v = (turn_body_frame((x + eps * dx)[None], shape, turn)[0][0] - x1[0]) / eps
+    np.testing.assert_allclose(P1[0], np.outer(v, v), atol=1e-4 * np.abs(P).max())
+    # past the bound: no turn
+    if abs(beta) > 1e-3:
+        assert clicked_axis_turn(x, shape, {"head": head, "tail": tail}, abs(beta) / 2) == 0.0
+
+
+def test_a_track_from_clicks_takes_the_clicked_body_axis(flight_recording):
+    """Clicks whose head-tail line is pitched 5 deg up from the model's: the track's body
+    pitch is 5 deg up from the truth's, its outline still on the fly's; the true clicks
+    leave the model's own axis."""
+    from dataclasses import replace as dc_replace
+
+    from flytrack.kinematics import pose_kinematics
+
+    rec = load_recording(flight_recording)
+    truth = read_pose_csv(flight_recording / "truth.csv")
+    cfg = replace(TrackConfig(both_ways=False, fit_wings=False),
+                  repair=replace(TrackConfig().repair, enabled=False))
+    plain = track_recording(rec, frames=range(0, 8), prior=default_database(), config=cfg)
+    assert abs(plain.shape.axis_pitch_deg) < 1.5
+    lm = FlyModel(plain.shape).landmarks(truth[0])
+    Rb = Rotation.from_quat(truth[0, 3:7])
+    up5 = Rotation.from_rotvec([0.0, np.deg2rad(5.0), 0.0])
+    head = lm["tail"] + Rb.apply(up5.apply(Rb.inv().apply(lm["head"] - lm["tail"])))
+    pts = {k: v.copy() for k, v in rec.init_points.items()}
+    for c, cam in enumerate(rec.cameras):
+        if np.all(np.isfinite(pts["head"][c])):
+            pts["head"][c] = cam.project(head[None])[0]
+    tilted = track_recording(dc_replace(rec, init_points=pts), frames=range(0, 8),
+                             prior=default_database(), config=cfg)
+    assert tilted.shape.axis_pitch_deg == pytest.approx(plain.shape.axis_pitch_deg - 5.0,
+                                                        abs=1.0)
+    pitch = [pose_kinematics(s, rec.fps, up=rec.up)["body_pitch_deg"]
+             for s in (tilted.state, truth[:8], plain.state)]
+    assert np.median(pitch[0] - pitch[1]) == pytest.approx(5.0 + np.median(pitch[2] - pitch[1]),
+                                                           abs=1.0)
+    # the outline fits the same: the body where the truth's is
+    a = FlyModel(tilted.shape).world_points(tilted.state)["body"]
+    b = FlyModel(FlyShape()).world_points(truth[:8])["body"]
+    assert np.median(np.linalg.norm(a - b, axis=-1)) < 0.05
+    off = replace(cfg, click_axis_max_deg=None)
+    model_axis = track_recording(dc_replace(rec, init_points=pts), frames=range(0, 8),
+                                 prior=default_database(), config=off)
+    assert model_axis.shape.axis_pitch_deg == 0.0
+
+
+def test_keyframes_set_about_the_clicked_axis_are_kept_in_it(flight_recording):
+    """A track in the clicked axis, corrected by a keyframe: tracked again in the model's
+    own frame, the result is in the clicked axis again and the keyframe is kept as set."""
+    from flytrack.keyframes import Keyframe, track_with_keyframes
+
+    rec = load_recording(flight_recording)
+    cfg = replace(TrackConfig(both_ways=False, fit_wings=False),
+                  repair=replace(TrackConfig().repair, enabled=False))
+    first = track_recording(rec, frames=range(0, 10), prior=default_database(), config=cfg)
+    assert first.shape.axis_pitch_deg != 0.0
+    key = Keyframe(6, first.state[6].copy(), ("body", "left_wing", "right_wing"))
+    again = track_with_keyframes(rec, range(0, 10), {6: key}, prior=default_database(),
+                                 config=cfg, shape=first.shape)
+    assert again.shape.axis_pitch_deg == pytest.approx(first.shape.axis_pitch_deg)
+    np.testing.assert_allclose(again.state[6], key.state, atol=1e-9)
+    # the frames around it where the first track had them (its body, in the same frame)
+    turn = [np.rad2deg((Rotation.from_quat(a[3:7]).inv() * Rotation.from_quat(b[3:7]))
+                       .magnitude()) for a, b in zip(again.state, first.state, strict=True)]
+    assert np.max(turn) < 2.0

@@ -238,7 +238,7 @@ def _load_prior(prior_files, no_prior):
 
 def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, *,
                auto_init=False, fit_shape=False, keyframes=None, progress=None,
-               keep_turned_over=False, fixed_wings=False, one_way=False):
+               keep_turned_over=False, fixed_wings=False, one_way=False, model_axis=False):
     """Track a recording into ``output``; return (result, paths, seconds).
 
     ``keyframes``: a keyframes.csv to anchor the track on (keyframes.py); ``progress``
@@ -260,6 +260,10 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
 
     config = TrackConfig(auto_init=auto_init, fit_shape=fit_shape, fit_wings=not fixed_wings,
                          flip=FlipConfig(enabled=not keep_turned_over), both_ways=not one_way)
+    if model_axis:
+        from dataclasses import replace
+
+        config = replace(config, click_axis_max_deg=None)
     kfs = None
     if keyframes is not None:
         from .errors import RecordingError
@@ -296,7 +300,10 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
                "recording": str(rec.path.resolve()),
                "wing_rotation": "as fitted" if keep_turned_over else "leading edge leads",
                "wing_outline": "the model's" if fixed_wings else "chord profile fitted",
-               "wings": "forward only" if one_way else "better of forward and backward"}
+               "wings": "forward only" if one_way else "better of forward and backward",
+               "body_axis": ("the model's" if not result.shape.axis_pitch_deg else
+                             "the clicked head-tail line (the model's outline turned "
+                             f"{result.shape.axis_pitch_deg:+.1f} deg about the body y axis)")}
     if keyframes is not None:
         options["keyframes"] = str(Path(keyframes).resolve())
     paths = write_track(result, output, up=rec.up, options=options, overwrite=overwrite,
@@ -343,15 +350,19 @@ def _status_line(result) -> str:
 @click.option("--one-way", is_flag=True,
               help="Track forward only (about twice as fast): do not also track the "
                    "recording backwards and take each frame's better-fitting wings.")
+@click.option("--model-axis", is_flag=True,
+              help="Measure the body's angles about the model's own axis: do not turn the "
+                   "body frame to the head-tail line of the clicked init points.")
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
 def track(recording, output, frame_spec, prior_files, no_prior, auto_init, fit_shape,
-          keyframes, keep_turned_over, fixed_wings, one_way, overwrite):
+          keyframes, keep_turned_over, fixed_wings, one_way, model_axis, overwrite):
     """Track the fly's body and wings in RECORDING."""
     result, paths, seconds = _run_track(recording, output, frame_spec, prior_files, no_prior,
                                         overwrite, auto_init=auto_init, fit_shape=fit_shape,
                                         keyframes=keyframes,
                                         keep_turned_over=keep_turned_over,
-                                        fixed_wings=fixed_wings, one_way=one_way)
+                                        fixed_wings=fixed_wings, one_way=one_way,
+                                        model_axis=model_axis)
     click.echo(f"tracked {result.n} frames in {seconds:.1f} s ({result.n / seconds:.1f} "
                f"frames/s): {_status_line(result)}")
     if result.message:

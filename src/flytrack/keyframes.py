@@ -205,12 +205,27 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
 
     Returns one TrackResult over ``frames``; its ``keyframes`` lists the anchored frames.
     """
-    from .track import TrackConfig, frame_rank, frame_rows, merge_results, track_recording
+    from .track import (
+        TrackConfig,
+        frame_rank,
+        frame_rows,
+        merge_results,
+        track_recording,
+        turn_body_frame,
+        with_clicked_axis,
+    )
 
     anchors = {k: kf.state for k, kf in keyframes.items() if k in frames}
     if not anchors:
         raise RecordingError(f"keyframes: none of the keyframes ({_span(keyframes)}) is in "
                              f"the tracked frames {frames.start}:{frames.stop}")
+    # tracked in the model's own body frame (its motion database and thresholds are), the
+    # keyframes and the shape set in the clicked axis's turned to it, and turned back after
+    axis = shape.axis_pitch_deg if shape is not None else 0.0
+    if axis:
+        keys = sorted(anchors)
+        states, shape = turn_body_frame(np.array([anchors[k] for k in keys]), shape, axis)
+        anchors = dict(zip(keys, states, strict=True))
     fwd = track_recording(rec, frames=frames, prior=prior, config=config, shape=shape,
                           anchors=anchors, progress=progress)
     shape = fwd.shape
@@ -226,8 +241,8 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
     from .wingflip import flip_result
 
     cfg = config or TrackConfig()
-    merged = merge_results(fwd, rows, keyframes=sorted(anchors))
-    return with_cut_flagged(flip_result(merged, cfg.flip), cfg.quality)
+    merged = merge_results(fwd, rows, keyframes=sorted(anchors), axis_turn_deg=-axis)
+    return with_clicked_axis(with_cut_flagged(flip_result(merged, cfg.flip), cfg.quality))
 
 
 def _backward_spans(frames: range, keyframes) -> list[tuple[int, int]]:

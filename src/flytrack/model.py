@@ -177,6 +177,11 @@ class FlyShape:
         Control points (chord x, span y) of the right wing's closed outline in its frame.
     hinge : (3,)
         ``T_bw`` of the right wing; the left hinge is its mirror image in y.
+    axis_pitch_deg : float
+        The body, head and hinges as given above, turned by this angle about the body y
+        axis (positive raises the head): where the body frame's x axis lies in the
+        animal's outline. 0 is the model's own axis; a track started from clicks sets it
+        so that the clicked head-tail line is the body axis (see the tracker).
     """
 
     centerline: tuple = ((-1.25, 0.04), (-0.70, 0.02), (-0.15, -0.04), (0.35, -0.05),
@@ -189,6 +194,7 @@ class FlyShape:
     head_radius: tuple = (0.0, 0.24, 0.31, 0.29, 0.20, 0.0)
     wing_outline: tuple = field(default_factory=lambda: tuple(map(tuple, _default_wing_outline())))
     hinge: tuple = (0.30, 0.28, -0.27)
+    axis_pitch_deg: float = 0.0
 
     def __post_init__(self):
         checks = {
@@ -224,18 +230,36 @@ class FlyShape:
             )
         for name in ("body_radius", "head_radius", "hinge"):
             object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
+        if not np.isfinite(self.axis_pitch_deg) or abs(self.axis_pitch_deg) > 45.0:
+            raise InputError(
+                f"Expected FlyShape.axis_pitch_deg finite and within 45 deg, got "
+                f"{self.axis_pitch_deg!r}"
+            )
+        object.__setattr__(self, "axis_pitch_deg", float(self.axis_pitch_deg))
+
+    def turn(self, points: np.ndarray) -> np.ndarray:
+        """Points (..., 3) of the body's own geometry (centreline, head, hinge as given) in
+        the body frame: turned by ``axis_pitch_deg`` about the y axis."""
+        points = np.asarray(points, float)
+        if self.axis_pitch_deg == 0.0:
+            return points
+        a = np.deg2rad(self.axis_pitch_deg)
+        c, s = np.cos(a), np.sin(a)
+        # R_y(a): x' = c x + s z, z' = -s x + c z; a point ahead of the origin rises (-z)
+        Ry = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+        return points @ Ry.T
 
     # -- derived ------------------------------------------------------------------------
     @property
     def tail(self) -> np.ndarray:
         """Body-frame position of the abdomen tip."""
         x, z = self.centerline[0]
-        return np.array([x, 0.0, z])
+        return self.turn(np.array([x, 0.0, z]))
 
     @property
     def head_tip(self) -> np.ndarray:
         """Body-frame position of the front of the head."""
-        return np.array([self.head_start + self.head_length, 0.0, self.head_z])
+        return self.turn(np.array([self.head_start + self.head_length, 0.0, self.head_z]))
 
     @property
     def length(self) -> float:
@@ -251,7 +275,7 @@ class FlyShape:
         """``T_bw`` of ``"left_wing"`` or ``"right_wing"`` in the body frame."""
         h = np.array(self.hinge)
         h[1] *= WING_SIDES[side]
-        return h
+        return self.turn(h)
 
     def wing_tip(self, side: str) -> np.ndarray:
         """Wing-frame position of the wing tip (the farthest point along the span)."""
@@ -276,7 +300,8 @@ class FlyShape:
 
     def centered(self) -> FlyShape:
         """The same shape shifted along x (and z) so the head-tail midpoint is the origin."""
-        mid = 0.5 * (self.head_tip + self.tail)
+        upright = replace(self, axis_pitch_deg=0.0)  # shifted in its own geometry
+        mid = 0.5 * (upright.head_tip + upright.tail)
         dx, dz = float(mid[0]), float(mid[2])
         return replace(
             self,
@@ -387,6 +412,7 @@ def build_parts(shape: FlyShape, *, n_u: int = 24, n_v: int = 16,
     htan = np.tile([1.0, 0.0, 0.0], (len(hu), 1))
     hradius = _clamped_basis(len(shape.head_radius), n_h) @ np.asarray(shape.head_radius)
     head = _revolve(hcenter, htan, hradius, shape.lateral_ratio, n_v)
+    body, head = shape.turn(body), shape.turn(head)
     parts = {}
     for name, rings in (("body", body), ("head", head)):
         parts[name] = PartGeometry(

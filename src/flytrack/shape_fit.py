@@ -48,8 +48,9 @@ def reshape(shape: FlyShape, params: np.ndarray) -> FlyShape:
     rad = np.asarray(shape.body_radius, float).copy()
     rad[1:-1] *= np.exp(p[1:1 + inner])
     h = float(np.exp(p[1 + inner]))
-    mid = 0.5 * (shape.head_tip[0] + shape.tail[0])
-    tip = mid + (shape.head_tip[0] - mid) * s
+    upright = replace(shape, axis_pitch_deg=0.0)  # in the body's own geometry
+    mid = 0.5 * (upright.head_tip[0] + upright.tail[0])
+    tip = mid + (upright.head_tip[0] - mid) * s
     head_back = tip - shape.head_length * s * h
     return replace(
         shape,
@@ -156,7 +157,8 @@ def grow_body(shape: FlyShape, d: float) -> FlyShape:
         r = np.asarray(getattr(shape, name), float).copy()
         r[1:-1] = np.maximum(r[1:-1] + d, 0.1 * r[1:-1])
         out[name] = tuple(r)
-    extent = shape.head_tip[0] - shape.tail[0]
+    upright = replace(shape, axis_pitch_deg=0.0)
+    extent = upright.head_tip[0] - upright.tail[0]
     k = max(extent + 2 * d, 0.5 * extent) / extent
     return reshape(replace(shape, **out), np.r_[np.log(k), np.zeros(len(shape.body_radius) - 2),
                                                0.0])

@@ -123,6 +123,14 @@ class TrackConfig:
     fit_wings_frames: int = 16
     fit_wings_stride: int = 2
     fit_wings_min_gain: float = 0.01
+    # from clicks, the body axis is the clicked head-tail line: once the track is done, its
+    # body frame is turned about its y axis, and the model's outline back within it, so
+    # that the outline stays where it is and the frame's head-tail line has the clicked
+    # line's pitch at the clicked frame (as the backward pass found that frame, where it
+    # ran); the model's straight body fits a humped, drooping fly pitched, and a
+    # digitizer's body axis is the head-tail line. Not by more than this (deg; None: the
+    # model's own axis)
+    click_axis_max_deg: float | None = 15.0
 
     def one_pass(self) -> TrackConfig:
         """These options for one pass of a larger track (the repair's, the two ways from a
@@ -167,6 +175,11 @@ class TrackResult:
     #: the frame the automatic start found the fly at, when not the first (the frames
     #: before it tracked backwards from it)
     started_at: int | None = None
+    #: the clicked head and tail (world) of the first frame ("frame"), when the track
+    #: started from them: the body axis it is turned to once done (with_clicked_axis)
+    clicked: dict | None = None
+    #: the angle (deg) the body frame is still to turn about its y axis (with_clicked_axis)
+    axis_turn_deg: float = 0.0
 
     @property
     def n(self) -> int:
@@ -262,6 +275,54 @@ def _fit_wings(shape: FlyShape, frames: list, cams, cfg: TrackConfig) -> FlyShap
     if second.iou_after < first.iou_before + cfg.fit_wings_min_gain:
         return None
     return second.shape
+
+
+def clicked_axis_turn(x: np.ndarray, shape: FlyShape, clicked: dict, max_deg: float) -> float:
+    """The angle (deg) about the body y axis by which state x's body frame turns to give its
+    head-tail line the pitch of the clicked head and tail (world points ``clicked["head"]``
+    and ``["tail"]``): the pitch of the clicked line in the frame less the model's own. Only
+    the pitch: the model is left-right symmetric, so its yaw and roll have no such bias. 0
+    when it is more than ``max_deg`` (a click or a fit gone wrong)."""
+    from scipy.spatial.transform import Rotation
+
+    d_click = Rotation.from_quat(x[3:7]).inv().apply(
+        np.asarray(clicked["head"], float) - np.asarray(clicked["tail"], float))
+    d_model = shape.head_tip - shape.tail
+
+    def pitch(v):
+        return float(np.degrees(np.arctan2(-v[2], v[0])))
+
+    beta = pitch(d_click) - pitch(d_model)
+    return beta if abs(beta) <= max_deg else 0.0
+
+
+def turn_body_frame(states: np.ndarray, shape: FlyShape, beta_deg: float,
+                    covariances: np.ndarray | None = None):
+    """States (N, 15) and shape in a body frame turned by ``beta_deg`` about its y axis,
+    the model staying where it is in the world: the body's quaternion turned by beta, the
+    outline (body, head, hinges) by -beta within the frame (``FlyShape.axis_pitch_deg``),
+    each wing's quaternion by -beta before it so that it keeps its orientation in the
+    world. Returns (states, shape) or, with ``covariances`` (N, 15, 15), (states, shape,
+    covariances), these mapped by the same (linear) change of the quaternions."""
+    from scipy.spatial.transform import Rotation
+
+    turn = Rotation.from_rotvec([0.0, np.deg2rad(beta_deg), 0.0])
+    out = np.array(states, float, copy=True)
+    ok = np.all(np.isfinite(out), axis=1)
+    out[ok, 3:7] = (Rotation.from_quat(out[ok, 3:7]) * turn).as_quat()
+    for sl in WING_SLICES.values():
+        out[ok, sl] = (turn.inv() * Rotation.from_quat(out[ok, sl])).as_quat()
+    turned = replace(shape, axis_pitch_deg=shape.axis_pitch_deg - beta_deg)
+    if covariances is None:
+        return out, turned
+    # each quaternion's change is a product with a constant one, linear in its components:
+    # column i of its matrix is unit quaternion i so multiplied
+    unit = Rotation.from_quat(np.eye(4))
+    J = np.eye(15)
+    J[3:7, 3:7] = (unit * turn).as_quat().T
+    for sl in WING_SLICES.values():
+        J[sl, sl] = (turn.inv() * unit).as_quat().T
+    return out, turned, J @ np.asarray(covariances, float) @ J.T
 
 
 def _fit_cost(upd) -> float:
@@ -454,6 +515,13 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     wing_frames = [] if cfg.fit_wings and anchors is None and lead is None else None
     model = None
     P = None
+    # the clicked head and tail (the first frame's), when the track starts from them
+    axis_from_clicks = (cfg.click_axis_max_deg is not None and initial is None
+                        and lead is None and not anchors and forward
+                        and rec.init_points is not None and not cfg.auto_init)
+    clicked = (triangulate_init_points(rec.cameras, rec.init_points,
+                                       source=f"{rec.path} init points")
+               if axis_from_clicks else None)
     if lead is not None:
         states = [np.asarray(x, float) for x in lead[0]]
         P = np.asarray(lead[1], float)
@@ -629,6 +697,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
         used_prior=np.asarray(used, bool), shape=shape if shape is not None else FlyShape(),
         camera_names=rec.camera_names, timing=timing, message=message, view_notes=view_notes,
         part_status=flags, evidence=ev,
+        clicked=None if clicked is None or not done else {
+            "frame": int(done[0]), "head": clicked["head"], "tail": clicked["tail"]},
     )
     if anchors:  # keyframes.py turns the wings over once all its passes are in
         return result
@@ -641,17 +711,42 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
     the span resolved (wingflip.py) and its parts cut by the border flagged."""
     if getattr(frames, "step", 1) < 0:
         return result
+    clicked = result.clicked  # the first pass's, whatever the passes below keep
     if cfg.repair.enabled and not result.message and result.n > 1:
         from .repair import repair_track
 
         result, found = repair_track(rec, result, prior=prior, config=cfg, progress=progress,
                                      segmenters=segs, until=frames[-1])
         result.found_again = found
+    back_first = {}  # the backward pass's first frame -> its state (_wings_both_ways)
     if cfg.both_ways and not result.message and result.n > 2:
         t0 = time.perf_counter()
-        result = _wings_both_ways(rec, result, prior, cfg, segs, progress)
+        result = _wings_both_ways(rec, result, prior, cfg, segs, progress, back_first)
         result.timing["both ways"] = time.perf_counter() - t0
-    return with_cut_flagged(flip_result(result, cfg.flip), cfg.quality)
+    result = with_cut_flagged(flip_result(result, cfg.flip), cfg.quality)
+    if clicked is None or cfg.click_axis_max_deg is None:
+        return result
+    # the clicked frame's body as the backward pass found it, where it reached it: come
+    # from the frames after, it has settled, where the first pass's first frames are
+    # only as good as the fit from the clicks (on a take-off, up to 15 deg off)
+    rows = {int(f): i for i, f in enumerate(result.frames)}
+    k0 = clicked["frame"]
+    x0 = back_first.get(k0, result.state[rows[k0]] if k0 in rows else None)
+    if x0 is None:
+        return result
+    beta = clicked_axis_turn(x0, result.shape, clicked, cfg.click_axis_max_deg)
+    return with_clicked_axis(replace(result, axis_turn_deg=beta))
+
+
+def with_clicked_axis(result: TrackResult) -> TrackResult:
+    """The finished track in the body frame of the clicked axis (``axis_turn_deg``,
+    :func:`turn_body_frame`): the tracker fits in the model's own frame throughout (its
+    motion database and thresholds are the model's), and the result is turned once."""
+    if not result.axis_turn_deg:
+        return result
+    state, shape, cov = turn_body_frame(result.state, result.shape, result.axis_turn_deg,
+                                        result.covariance)
+    return replace(result, state=state, shape=shape, covariance=cov, axis_turn_deg=0.0)
 
 
 def with_cut_flagged(result: TrackResult, qcfg: QualityConfig) -> TrackResult:
@@ -706,8 +801,8 @@ def _backward_pass(rec, result: TrackResult, last: int, prior, cfg: TrackConfig,
     return merge_results(part, pieces) if pieces else part
 
 
-def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, progress=None
-                     ) -> TrackResult:
+def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, progress=None,
+                     first: dict | None = None) -> TrackResult:
     """Each wing of the track taken, frame by frame, from a second pass that tracks the
     recording backwards from the end of its last run of ``ok`` frames, where that pass's
     frame is ``ok``, its body agrees with the track's and its wing fits the images better
@@ -718,7 +813,7 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, pr
     lasts until the next. Tracked backwards (predicted by the motion database played
     backwards), the same half-stroke is entered from its other reversal, so the two passes'
     wrong half-strokes seldom coincide, and where they differ the images can choose
-    (README)."""
+    (README). ``first``, a dict, is given the backward pass's lowest frame -> its state."""
     # from the end of the last run of ok frames long enough to trust (an ok frame or two
     # among flagged ones, where the fly leaves the views, is a poor start)
     runs = finite_runs(np.array([st == "ok" for st in result.status]))
@@ -733,6 +828,8 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, pr
     # in frame order, its own wings' turn-over resolved (a turned-over wing's silhouettes
     # are the same: the images could not choose between the two)
     back = flip_result(back, cfg.flip)
+    if first is not None and back.n and back.status[0] not in ("predicted", "lost"):
+        first[int(back.frames[0])] = back.state[0].copy()  # its lowest frame (frame order)
     row = {int(f): i for i, f in enumerate(back.frames)}
     cands = []
     for i, k in enumerate(result.frames):
