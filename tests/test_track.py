@@ -750,3 +750,34 @@ def test_keyframes_set_about_the_clicked_axis_are_kept_in_it(flight_recording):
     turn = [np.rad2deg((Rotation.from_quat(a[3:7]).inv() * Rotation.from_quat(b[3:7]))
                        .magnitude()) for a, b in zip(again.state, first.state, strict=True)]
     assert np.max(turn) < 2.0
+
+
+def test_the_clicked_axis_is_measured_on_the_backward_pass_where_it_reached_the_frame(
+        flight_recording, monkeypatch):
+    """The clicked frame's body is taken as the backward pass found it (come from the
+    frames after), not as the first pass's first fit."""
+    import flytrack.track as T
+
+    rec = load_recording(flight_recording)
+    seen, real_both, real_turn = [], T._wings_both_ways, T.clicked_axis_turn
+
+    def both(rec, result, prior, cfg, segs, progress=None, first=None):
+        out = real_both(rec, result, prior, cfg, segs, progress, first)
+        seen.append(dict(first))
+        return out
+
+    measured = []
+
+    def turn(x, shape, clicked, max_deg):
+        measured.append(np.array(x))
+        return real_turn(x, shape, clicked, max_deg)
+
+    monkeypatch.setattr(T, "_wings_both_ways", both)
+    monkeypatch.setattr(T, "clicked_axis_turn", turn)
+    cfg = replace(TrackConfig(fit_wings=False), repair=replace(TrackConfig().repair,
+                                                               enabled=False))
+    result = track_recording(rec, frames=range(0, 12), prior=default_database(), config=cfg)
+    assert len(seen) == 1 and 0 in seen[0] and len(measured) == 1
+    np.testing.assert_array_equal(measured[0], seen[0][0])
+    assert result.shape.axis_pitch_deg == pytest.approx(
+        -real_turn(seen[0][0], replace(result.shape, axis_pitch_deg=0.0), result.clicked, 15.0))
