@@ -781,3 +781,15 @@ def test_the_clicked_axis_is_measured_on_the_backward_pass_where_it_reached_the_
     np.testing.assert_array_equal(measured[0], seen[0][0])
     assert result.shape.axis_pitch_deg == pytest.approx(
         -real_turn(seen[0][0], replace(result.shape, axis_pitch_deg=0.0), result.clicked, 15.0))
+
+
+def test_in_two_views_a_rival_start_must_fit_clearly_better_than_the_prediction():
+    from flytrack.track import _chosen_start
+
+    costs = np.array([1.00, 0.97, 1.20])  # the held wings 3 % better than the prediction
+    assert _chosen_start(costs, 3, 0.05) == 1  # three views: the lowest cost
+    assert _chosen_start(costs, 2, 0.05) == 0  # two: not by enough
+    assert _chosen_start(costs, 2, None) == 1
+    assert _chosen_start(np.array([1.0, 0.90, 0.93]), 2, 0.05) == 1  # 10 % better: taken
+    assert _chosen_start(np.array([np.inf, 2.0]), 2, 0.05) == 1  # no fit from the prediction
+    assert _chosen_start(np.array([0.8, 1.0]), 2, 0.05) == 0

@@ -74,6 +74,11 @@ class TrackConfig:
     # also a short fit from the wings held where they were, when the prediction moves a
     # wing more than this (deg; None: never; see the tracker's loop)
     hold_deg: float | None = 4.0
+    # in a frame only two views see, a rival start (the wings held, constant velocity)
+    # replaces the prediction only where its residual is this fraction lower: two views'
+    # edges tell the starts apart less, and held wings that fit them about as well lag the
+    # wingbeat by frames (None: the lowest residual wins, as with more views)
+    two_view_rival_margin: float | None = 0.05
     init_sigma_mm: float = 0.05
     init_sigma_body_rad: float = 0.05
     init_sigma_wing_rad: float = 0.15
@@ -323,6 +328,17 @@ def turn_body_frame(states: np.ndarray, shape: FlyShape, beta_deg: float,
     for sl in WING_SLICES.values():
         J[sl, sl] = (turn.inv() * unit).as_quat().T
     return out, turned, J @ np.asarray(covariances, float) @ J.T
+
+
+def _chosen_start(costs: np.ndarray, n_views: int, two_view_margin: float | None) -> int:
+    """Which of the starts' short fits goes on (the first is the prediction's): the lowest
+    cost; in a frame ``n_views`` == 2 sees, the prediction unless another's cost is
+    ``two_view_margin`` (a fraction) lower (TrackConfig.two_view_rival_margin)."""
+    best = int(np.argmin(costs))
+    if (two_view_margin is not None and best != 0 and n_views == 2
+            and costs[best] > costs[0] * (1.0 - two_view_margin)):
+        return 0
+    return best
 
 
 def _fit_cost(upd) -> float:
@@ -618,7 +634,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 # show in one fit's residual)
                 short = replace(fcfg, iterations=cfg.hypothesis_iterations)
                 fits = [update(model, x0, P_pred, correspond, short, refine) for x0 in starts]
-                best = int(np.argmin(_rival_costs(fits, cfg.register.search_px)))
+                best = _chosen_start(_rival_costs(fits, cfg.register.search_px),
+                                     sum(t is not None for t in targets),
+                                     cfg.two_view_rival_margin)
                 rest = replace(fcfg, iterations=max(fcfg.iterations - short.iterations, 1))
                 upd = update(model, starts[best], P_pred, correspond, rest, refine,
                              x_start=fits[best].x)
