@@ -241,8 +241,8 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
     from .wingflip import flip_result
 
     cfg = config or TrackConfig()
-    merged = merge_results(fwd, rows, keyframes=sorted(anchors), axis_turn_deg=-axis)
-    return with_clicked_axis(with_cut_flagged(flip_result(merged, cfg.flip), cfg.quality))
+    merged = merge_results(fwd, rows, keyframes=sorted(anchors))
+    return with_clicked_axis(with_cut_flagged(flip_result(merged, cfg.flip), cfg.quality), -axis)
 
 
 def _backward_spans(frames: range, keyframes) -> list[tuple[int, int]]:

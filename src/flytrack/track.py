@@ -183,8 +183,6 @@ class TrackResult:
     #: the clicked head and tail (world) of the first frame ("frame"), when the track
     #: started from them: the body axis it is turned to once done (with_clicked_axis)
     clicked: dict | None = None
-    #: the angle (deg) the body frame is still to turn about its y axis (with_clicked_axis)
-    axis_turn_deg: float = 0.0
 
     @property
     def n(self) -> int:
@@ -753,18 +751,19 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
     if x0 is None:
         return result
     beta = clicked_axis_turn(x0, result.shape, clicked, cfg.click_axis_max_deg)
-    return with_clicked_axis(replace(result, axis_turn_deg=beta))
+    return with_clicked_axis(result, beta)
 
 
-def with_clicked_axis(result: TrackResult) -> TrackResult:
-    """The finished track in the body frame of the clicked axis (``axis_turn_deg``,
-    :func:`turn_body_frame`): the tracker fits in the model's own frame throughout (its
-    motion database and thresholds are the model's), and the result is turned once."""
-    if not result.axis_turn_deg:
+def with_clicked_axis(result: TrackResult, beta_deg: float) -> TrackResult:
+    """The finished track in a body frame turned by ``beta_deg`` about its y axis
+    (:func:`turn_body_frame`), to the clicked axis: the tracker fits in the model's own
+    frame throughout (its motion database and thresholds are the model's), and the result
+    is turned once."""
+    if not beta_deg:
         return result
-    state, shape, cov = turn_body_frame(result.state, result.shape, result.axis_turn_deg,
+    state, shape, cov = turn_body_frame(result.state, result.shape, beta_deg,
                                         result.covariance)
-    return replace(result, state=state, shape=shape, covariance=cov, axis_turn_deg=0.0)
+    return replace(result, state=state, shape=shape, covariance=cov)
 
 
 def with_cut_flagged(result: TrackResult, qcfg: QualityConfig) -> TrackResult:
