@@ -123,6 +123,10 @@ def run_kinematics(out: str | Path, *, fps: float | None = None, up=None,
     summary["unusable_views"] = meta.get("view_notes", [])
     # frames where a wing was found turned over about its span and set right (wingflip.py)
     summary["turned_over_frames"] = {w: len(f) for w, f in meta.get("turned_over", {}).items()}
+    # frames where a wing's rotation about its span was searched again and changed
+    # (span_search.py)
+    summary["span_searched_frames"] = {w: len(f)
+                                       for w, f in meta.get("span_searched", {}).items()}
     quality = frame_quality(out, poses.frames)
     summary["flagged_frames"] = int(sum(q != "ok" for q in quality))
     write_table(out / "kinematics.csv", KINEMATICS_COLUMNS + ("quality",),
@@ -179,7 +183,8 @@ def _flagged_in(quality: list[str], frames, stroke: dict) -> int:
 
 def track_meta(out: str | Path) -> dict:
     """The attributes of a track's ``track.h5`` (JSON ones decoded): options, inputs_sha256,
-    cameras, view_notes, keyframes, turned_over, up, shape, fps, message, flytrack_version;
+    cameras, view_notes, keyframes, turned_over, span_searched, up, shape, fps, message,
+    flytrack_version;
     empty without a track.h5."""
     h5 = Path(out) / "track.h5"
     if not h5.exists():
@@ -189,7 +194,7 @@ def track_meta(out: str | Path) -> dict:
     meta: dict = {}
     with h5py.File(h5, "r") as f:
         for k in ("options", "inputs_sha256", "cameras", "view_notes", "keyframes",
-                  "turned_over", "up", "shape"):
+                  "turned_over", "span_searched", "up", "shape"):
             if k in f.attrs:
                 meta[k] = json.loads(f.attrs[k])
         if "fps" in f.attrs:

@@ -52,6 +52,7 @@ from .register import GROUP_INDEX, RegisterConfig, register, research
 from .repair import RepairConfig, lost_run_stop
 from .segment import SegmentConfig, make_segmenters
 from .shape_fit import fit_body_shape, fit_wing_profile
+from .span_search import SpanSearchConfig, search_span_rotations
 from .wingflip import FlipConfig, flip_result
 
 __all__ = ["STATUSES", "TrackConfig", "TrackResult", "track_recording"]
@@ -114,6 +115,9 @@ class TrackConfig:
     # and starts again from the track's pose where its frames have been flagged, their
     # body unlike the track's ok one, this many frames in a row (it lost the fly; 0: never)
     both_ways_restart: int = 4
+    # each wing's rotation about its span searched again where its edges fit badly, once
+    # the track is done (span_search.py)
+    span_search: SpanSearchConfig = field(default_factory=SpanSearchConfig)
     # each wing's turn-over about its span resolved over the whole track (wingflip.py)
     flip: FlipConfig = field(default_factory=FlipConfig)
     # no fly turns its body faster than this (real take-offs and escapes: up to about
@@ -144,6 +148,7 @@ class TrackConfig:
         it."""
         return replace(self, repair=replace(self.repair, enabled=False),
                        flip=replace(self.flip, enabled=False), fit_wings=False,
+                       span_search=replace(self.span_search, enabled=False),
                        both_ways=False, quality=tracking_rules(self.quality))
 
 
@@ -177,6 +182,8 @@ class TrackResult:
     found_again: list = field(default_factory=list)
     #: wing -> frames where the tracked wing was turned over about its span (wingflip.py)
     turned_over: dict = field(default_factory=dict)
+    #: wing -> frames whose wing the search about its span changed (span_search.py)
+    span_searched: dict = field(default_factory=dict)
     #: the frame the automatic start found the fly at, when not the first (the frames
     #: before it tracked backwards from it)
     started_at: int | None = None
@@ -739,6 +746,13 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
         t0 = time.perf_counter()
         result = _wings_both_ways(rec, result, prior, cfg, segs, progress, back_first)
         result.timing["both ways"] = time.perf_counter() - t0
+    if cfg.span_search.enabled and not result.message:
+        t0 = time.perf_counter()
+        result = search_span_rotations(rec, result, segs, filter_cfg=cfg.filter,
+                                       register_cfg=cfg.register, cfg=cfg.span_search,
+                                       read_workers=cfg.read_workers,
+                                       process=cfg.segment_process)
+        result.timing["span search"] = time.perf_counter() - t0
     result = with_cut_flagged(flip_result(result, cfg.flip), cfg.quality)
     if clicked is None or cfg.click_axis_max_deg is None:
         return result

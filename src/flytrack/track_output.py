@@ -75,6 +75,7 @@ def write_track(result: TrackResult, out: str | Path, *, up=(0.0, 0.0, 1.0),
             f.attrs["view_notes"] = json.dumps(result.view_notes)
             f.attrs["keyframes"] = json.dumps([int(k) for k in result.keyframes])
             f.attrs["turned_over"] = json.dumps(result.turned_over)
+            f.attrs["span_searched"] = json.dumps(result.span_searched)
             if result.started_at is not None:
                 f.attrs["started_at"] = int(result.started_at)
             f.attrs["inputs_sha256"] = json.dumps(inputs or {})

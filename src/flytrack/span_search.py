@@ -1,0 +1,134 @@
+"""Each wing's rotation about its span searched again once the track is done.
+
+The rotation about the span is the angle a wing's silhouette edges settle least. Seen in
+two or three views, a flat wing turned 40-60 deg about its span from the truth is a local
+minimum of the edge residual: fitted again from where it is, for any number of
+iterations, it stays there; fitted from the wing turned back, it settles at the truth,
+and its own edges fit it better (a lower mean residual) than the wrong minimum's. The
+whole fit's residual does not tell the two apart: the body's edges, many more and fitted
+alike in both, hide the wing's difference (measured: README, "Where the angle of attack
+is wrong").
+
+So in every fitted frame of a finished track, each wing whose own edges fit
+``ratio`` times worse than the body's (the frame's noise level: blur, the fly's size and
+how unlike the model it is set it) is fitted again three times, from where it is and
+turned about its span by each of ``offsets_deg``, the rest of the pose held to the track's
+by the process noise of one frame; a turned fit replaces the track's pose where its wing's
+edges fit ``gain`` (a fraction) better than that refit's, with at least half as many of
+them (a wing that hides its edges behind the body fits the few it keeps well).
+
+Done once the track is whole (after the two passes' choice, before the turn-over about the
+span is resolved, which is blind to this: a turn of 180 deg leaves the silhouette), a
+frame's change does not feed the next frame's prediction, and the track's statuses stand.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .filter import FilterConfig, process_noise, update
+from .model import WING_SIDES, WING_SLICES, FlyModel
+from .register import GROUP_INDEX, RegisterConfig, register, residuals
+
+__all__ = ["SpanSearchConfig", "part_residual_px", "search_span_rotations", "turned_about_span"]
+
+
+@dataclass(frozen=True)
+class SpanSearchConfig:
+    """Options of :func:`search_span_rotations`."""
+
+    enabled: bool = True
+    offsets_deg: tuple[float, ...] = (-60.0, 60.0)
+    ratio: float = 1.4
+    gain: float = 0.1
+    iterations: int = 5
+
+
+def part_residual_px(model: FlyModel, x: np.ndarray, corr, group: str) -> tuple[float, int]:
+    """The mean point-to-ray residual (px) at state x of one part group's own edges
+    (register.GROUPS: the body or a wing), and how many edges it has (NaN, 0 without)."""
+    sel = corr.group == GROUP_INDEX[group]
+    if not sel.any():
+        return float("nan"), 0
+    sub = corr.select(sel)
+    r = np.linalg.norm(residuals(model, x[None], sub)[0], axis=1) / sub.mm_per_px
+    return float(np.mean(r)), int(sel.sum())
+
+
+def turned_about_span(x: np.ndarray, side: str, deg: float) -> np.ndarray:
+    """The state with one wing turned by ``deg`` about its own span (the wing frame's y)."""
+    out = np.array(x, float)
+    sl = WING_SLICES[side]
+    out[sl] = (Rotation.from_quat(out[sl]) * Rotation.from_rotvec([0.0, np.deg2rad(deg), 0.0])
+               ).as_quat()
+    return out
+
+
+def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
+                 fcfg: FilterConfig, cfg: SpanSearchConfig) -> tuple[np.ndarray, list[str]]:
+    """One frame's state with each wing's rotation about the span searched again (see the
+    module), and the wings whose search changed it."""
+    corr = correspond(x)
+    if not len(corr):
+        return x, []
+    body, _ = part_residual_px(model, x, corr, "body")
+    fit = replace(fcfg, iterations=cfg.iterations)
+    changed = []
+    for side in WING_SIDES:
+        here, n = part_residual_px(model, x, corr, side)
+        if not (n and here > cfg.ratio * body):
+            continue
+        again = update(model, x, P, correspond, fit)
+        base, n = part_residual_px(model, again.x, again.corr, side)
+        if not n:
+            continue
+        best, best_r = None, base * (1.0 - cfg.gain)
+        for deg in cfg.offsets_deg:
+            cand = update(model, x, P, correspond, fit, x_start=turned_about_span(x, side, deg))
+            r, m = part_residual_px(model, cand.x, cand.corr, side)
+            if m >= 0.5 * n and r < best_r:
+                best, best_r = cand.x, r
+        if best is not None:
+            x = best
+            corr = correspond(x)
+            body, _ = part_residual_px(model, x, corr, "body")
+            changed.append(side)
+    return x, changed
+
+
+def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
+                          register_cfg: RegisterConfig, cfg: SpanSearchConfig,
+                          read_workers: int = 1, process: bool = True):
+    """The finished track (track.TrackResult) with each fitted frame's wings searched again
+    about their span (see the module); ``result.span_searched`` lists, per wing, the frames
+    it changed."""
+    from .init import registration_model
+    from .pipeline import segmented_frames
+
+    out = {s: [] for s in WING_SIDES}
+    if not cfg.enabled or not cfg.offsets_deg or not result.n:
+        return replace(result, span_searched=out)
+    keys = {int(f) for f in result.keyframes}  # poses a person set are kept as set
+    rows = {int(k): i for i, k in enumerate(result.frames)
+            if result.status[i] not in ("predicted", "lost") and int(k) not in keys
+            and np.all(np.isfinite(result.state[i]))}
+    if not rows:
+        return replace(result, span_searched=out)
+    model = registration_model(result.shape)
+    P = process_noise(filter_cfg, 1.0 / result.fps)
+    state = result.state.copy()
+    for k, targets in segmented_frames(rec, sorted(rows), copy.deepcopy(segs), register_cfg,
+                                       read_workers=read_workers, process=process):
+        i = rows[int(k)]
+
+        def correspond(z, targets=targets):
+            return register(model, z, rec.cameras, targets, register_cfg)
+
+        state[i], changed = search_frame(model, state[i], correspond, P, filter_cfg, cfg)
+        for s in changed:
+            out[s].append(int(k))
+    return replace(result, state=state, span_searched=out)

@@ -1,0 +1,88 @@
+"""A wing's rotation about its span searched again where its edges fit badly (span_search.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from flytrack.filter import FilterConfig, process_noise, update
+from flytrack.init import registration_model
+from flytrack.io import load_recording
+from flytrack.kinematics import wing_angles, wing_quaternion, wing_vectors
+from flytrack.model import FlyShape
+from flytrack.prior import read_pose_csv
+from flytrack.register import frame_targets, register
+from flytrack.span_search import SpanSearchConfig, search_frame, turned_about_span
+from flytrack.synth import SynthConfig, synthesize
+
+sides = st.sampled_from(["left_wing", "right_wing"])
+
+
+def _turn_deg(a, b):
+    return np.rad2deg((Rotation.from_quat(a).inv() * Rotation.from_quat(b)).magnitude())
+
+
+@given(st.floats(-80, 80), st.floats(-40, 40), st.floats(10, 170), st.floats(-90, 90), sides)
+def test_a_wing_turned_about_its_span_keeps_its_span_and_turns_its_chord(stroke, dev, psi,
+                                                                          deg, side):
+    x = np.zeros(15)
+    x[3:7] = [0.0, 0.0, 0.0, 1.0]
+    x[7:11] = wing_quaternion(*np.deg2rad([stroke, dev, psi]), "left_wing")
+    x[11:15] = wing_quaternion(*np.deg2rad([stroke, dev, psi]), "right_wing")
+    y = turned_about_span(x, side, deg)
+    sl = slice(7, 11) if side == "left_wing" else slice(11, 15)
+    other = slice(11, 15) if side == "left_wing" else slice(7, 11)
+    span0, chord0 = wing_vectors(x[sl][None], side)
+    span1, chord1 = wing_vectors(y[sl][None], side)
+    np.testing.assert_allclose(span1, span0, atol=1e-9)  # the span stays
+    turn = np.rad2deg(np.arccos(np.clip(np.sum(chord0 * chord1), -1, 1)))
+    assert turn == pytest.approx(abs(deg), abs=1e-4)  # the chord turns about it by deg
+    np.testing.assert_array_equal(y[other], x[other])  # the other wing and the body stay
+    np.testing.assert_array_equal(y[:7], x[:7])
+    assert _turn_deg(turned_about_span(y, side, -deg)[sl], x[sl]) < 1e-6  # and back
+    # its angles: the same stroke and deviation
+    a0, a1 = wing_angles(x[sl], side), wing_angles(y[sl], side)
+    np.testing.assert_allclose(a1[:2], a0[:2], atol=1e-7)
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    out = tmp_path_factory.mktemp("span") / "rec"
+    synthesize(out, SynthConfig(fly="model", frames=6, size=320, fly_px=80.0, seed=31, noise=0.0,
+                                motion_blur=False, defocus=False, masks=False))
+    rec = load_recording(out)
+    return rec, read_pose_csv(out / "truth.csv"), registration_model(FlyShape())
+
+
+@pytest.mark.parametrize("deg", [-50.0, 50.0])
+def test_a_wing_the_fit_left_turned_about_its_span_is_found_again(clean, deg):
+    rec, truth, model = clean
+    k = 3
+    targets = frame_targets(rec, k, search_px=10.0)
+
+    def correspond(z):
+        return register(model, z, rec.cameras, targets)
+
+    P = process_noise(FilterConfig(), 1.0 / rec.fps)
+    start = turned_about_span(truth[k], "right_wing", deg)
+    fit = update(model, start, P, correspond, FilterConfig(iterations=10, full_every=1))
+    assert _turn_deg(fit.x[11:15], truth[k][11:15]) > 30  # fitting longer does not undo it
+    x, changed = search_frame(model, fit.x, correspond, P, FilterConfig(), SpanSearchConfig())
+    assert "right_wing" in changed
+    assert _turn_deg(x[11:15], truth[k][11:15]) < 5
+    assert _turn_deg(x[7:11], truth[k][7:11]) < 5
+
+
+def test_wings_whose_edges_fit_are_left_as_they_are(clean):
+    rec, truth, model = clean
+    for k in (1, 3, 5):
+        targets = frame_targets(rec, k, search_px=10.0)
+        x, changed = search_frame(model, truth[k],
+                                  lambda z, t=targets: register(model, z, rec.cameras, t),
+                                  process_noise(FilterConfig(), 1.0 / rec.fps), FilterConfig(),
+                                  SpanSearchConfig())
+        assert changed == []
+        np.testing.assert_array_equal(x, truth[k])
