@@ -14,9 +14,16 @@ from flytrack.io import load_recording
 from flytrack.kinematics import wing_angles, wing_quaternion, wing_vectors
 from flytrack.model import FlyShape
 from flytrack.prior import read_pose_csv
-from flytrack.register import frame_targets, register
-from flytrack.span_search import SpanSearchConfig, search_frame, turned_about_span
+from flytrack.register import RegisterConfig, frame_targets, register
+from flytrack.segment import SegmentConfig, make_segmenters
+from flytrack.span_search import (
+    SpanSearchConfig,
+    search_frame,
+    search_span_rotations,
+    turned_about_span,
+)
 from flytrack.synth import SynthConfig, synthesize
+from flytrack.track import TrackResult
 
 sides = st.sampled_from(["left_wing", "right_wing"])
 
@@ -70,8 +77,9 @@ def test_a_wing_the_fit_left_turned_about_its_span_is_found_again(clean, deg):
     start = turned_about_span(truth[k], "right_wing", deg)
     fit = update(model, start, P, correspond, FilterConfig(iterations=10, full_every=1))
     assert _turn_deg(fit.x[11:15], truth[k][11:15]) > 30  # fitting longer does not undo it
-    x, changed = search_frame(model, fit.x, correspond, P, FilterConfig(), SpanSearchConfig())
-    assert "right_wing" in changed
+    x, changed = search_frame(model, fit.x, correspond, P, FilterConfig(), SpanSearchConfig(),
+                              ["right_wing"])
+    assert changed == ["right_wing"]
     assert _turn_deg(x[11:15], truth[k][11:15]) < 5
     assert _turn_deg(x[7:11], truth[k][7:11]) < 5
 
@@ -83,6 +91,33 @@ def test_wings_whose_edges_fit_are_left_as_they_are(clean):
         x, changed = search_frame(model, truth[k],
                                   lambda z, t=targets: register(model, z, rec.cameras, t),
                                   process_noise(FilterConfig(), 1.0 / rec.fps), FilterConfig(),
-                                  SpanSearchConfig())
+                                  SpanSearchConfig(), ["left_wing", "right_wing"])
         assert changed == []
         np.testing.assert_array_equal(x, truth[k])
+
+
+def test_a_finished_track_is_searched_where_a_wing_fits_worse_than_the_tracks_wings(clean):
+    rec, truth, model = clean
+    n = len(truth)
+    state = truth.copy()
+    state[3] = turned_about_span(truth[3], "right_wing", 50.0)
+    result = TrackResult(
+        frames=np.arange(n), fps=rec.fps, state=state, covariance=np.zeros((n, 15, 15)),
+        residual_px=np.ones(n), correspondences=np.ones((n, 3), int), iou=np.ones((n, 3)),
+        status=["ok"] * n, iterations=np.ones(n, int), used_prior=np.zeros(n, bool),
+        shape=FlyShape(), camera_names=rec.camera_names, timing={})
+    rc = RegisterConfig(search_px=10.0)
+    out = search_span_rotations(rec, result, make_segmenters(rec, SegmentConfig()),
+                                filter_cfg=FilterConfig(), register_cfg=rc,
+                                cfg=SpanSearchConfig(), read_workers=0)
+    assert 3 in out.span_searched["right_wing"]
+    # every wing where it is: the one turned back, the others left or moved within a few deg
+    for k in range(n):
+        for sl in (slice(7, 11), slice(11, 15)):
+            assert _turn_deg(out.state[k, sl], truth[k, sl]) < 5
+    for k in set(range(n)) - set(out.span_searched["left_wing"] + out.span_searched["right_wing"]):
+        np.testing.assert_array_equal(out.state[k], truth[k])
+    off = search_span_rotations(rec, result, make_segmenters(rec, SegmentConfig()),
+                                filter_cfg=FilterConfig(), register_cfg=rc,
+                                cfg=SpanSearchConfig(enabled=False), read_workers=0)
+    np.testing.assert_array_equal(off.state, state)

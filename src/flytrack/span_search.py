@@ -9,13 +9,14 @@ whole fit's residual does not tell the two apart: the body's edges, many more an
 alike in both, hide the wing's difference (measured: README, "Where the angle of attack
 is wrong").
 
-So in every fitted frame of a finished track, each wing whose own edges fit
-``ratio`` times worse than the body's (the frame's noise level: blur, the fly's size and
-how unlike the model it is set it) is fitted again three times, from where it is and
-turned about its span by each of ``offsets_deg``, the rest of the pose held to the track's
-by the process noise of one frame; a turned fit replaces the track's pose where its wing's
-edges fit ``gain`` (a fraction) better than that refit's, with at least half as many of
-them (a wing that hides its edges behind the body fits the few it keeps well).
+So in a finished track, each fitted frame is registered once more, and each wing whose
+own edges fit worse than ``ratio`` times the median of every fitted frame's wing residuals
+(the track's own level: blur, the fly's size and how unlike the model it is set it; 1:
+the worse half) is fitted three times: from where it is, and turned about its span by each
+of ``offsets_deg``, the rest of the pose held to the track's by the process noise of one
+frame. A turned fit replaces the track's pose where its wing's edges fit ``gain`` (a
+fraction) better than the refit's, with at least half as many of them (a wing that hides
+its edges behind the body fits the few it keeps well).
 
 Done once the track is whole (after the two passes' choice, before the turn-over about the
 span is resolved, which is blind to this: a turn of 180 deg leaves the silhouette), a
@@ -43,7 +44,7 @@ class SpanSearchConfig:
 
     enabled: bool = True
     offsets_deg: tuple[float, ...] = (-60.0, 60.0)
-    ratio: float = 1.4
+    ratio: float = 1.0
     gain: float = 0.1
     iterations: int = 5
 
@@ -69,19 +70,12 @@ def turned_about_span(x: np.ndarray, side: str, deg: float) -> np.ndarray:
 
 
 def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
-                 fcfg: FilterConfig, cfg: SpanSearchConfig) -> tuple[np.ndarray, list[str]]:
-    """One frame's state with each wing's rotation about the span searched again (see the
-    module), and the wings whose search changed it."""
-    corr = correspond(x)
-    if not len(corr):
-        return x, []
-    body, _ = part_residual_px(model, x, corr, "body")
+                 fcfg: FilterConfig, cfg: SpanSearchConfig, sides) -> tuple[np.ndarray, list[str]]:
+    """One frame's state with the rotation about the span of each wing of ``sides``
+    searched again (see the module), and the wings whose search changed it."""
     fit = replace(fcfg, iterations=cfg.iterations)
     changed = []
-    for side in WING_SIDES:
-        here, n = part_residual_px(model, x, corr, side)
-        if not (n and here > cfg.ratio * body):
-            continue
+    for side in sides:
         again = update(model, x, P, correspond, fit)
         base, n = part_residual_px(model, again.x, again.corr, side)
         if not n:
@@ -94,8 +88,6 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
                 best, best_r = cand.x, r
         if best is not None:
             x = best
-            corr = correspond(x)
-            body, _ = part_residual_px(model, x, corr, "body")
             changed.append(side)
     return x, changed
 
@@ -120,15 +112,34 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
         return replace(result, span_searched=out)
     model = registration_model(result.shape)
     P = process_noise(filter_cfg, 1.0 / result.fps)
+
+    def frames(which):
+        for k, targets in segmented_frames(rec, sorted(which), copy.deepcopy(segs),
+                                           register_cfg, read_workers=read_workers,
+                                           process=process):
+            yield k, (lambda z, t=targets: register(model, z, rec.cameras, t, register_cfg))
+
+    # each wing's own edges at the track's poses, and how well the track's wings fit
+    fits = {}
+    for k, correspond in frames(rows):
+        x = result.state[rows[int(k)]]
+        corr = correspond(x)
+        for side in WING_SIDES:
+            r, n = part_residual_px(model, x, corr, side)
+            if n:
+                fits[(int(k), side)] = r
+    if not fits:
+        return replace(result, span_searched=out)
+    worse = cfg.ratio * float(np.median(list(fits.values())))
+    todo = {}
+    for (k, side), r in fits.items():
+        if r > worse:
+            todo.setdefault(k, []).append(side)
     state = result.state.copy()
-    for k, targets in segmented_frames(rec, sorted(rows), copy.deepcopy(segs), register_cfg,
-                                       read_workers=read_workers, process=process):
+    for k, correspond in frames(todo):
         i = rows[int(k)]
-
-        def correspond(z, targets=targets):
-            return register(model, z, rec.cameras, targets, register_cfg)
-
-        state[i], changed = search_frame(model, state[i], correspond, P, filter_cfg, cfg)
+        state[i], changed = search_frame(model, state[i], correspond, P, filter_cfg, cfg,
+                                         [s for s in WING_SIDES if s in todo[int(k)]])
         for s in changed:
             out[s].append(int(k))
     return replace(result, state=state, span_searched=out)
