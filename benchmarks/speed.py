@@ -1,6 +1,6 @@
 """End-to-end tracking speed: frames read, segmentation, prediction, registration + SPKF.
 
-Run: python benchmarks/speed.py [--frames 300] [--repeats 2] [--one-way]
+Run: python benchmarks/speed.py [--frames 300] [--repeats 2] [--one-way] [--no-span-search]
 
 Tracks a synthetic voluntary take-off (3 cameras, 512 x 512, PNG frames on disk, read
 and segmented ahead in threads) and prints frames/s and the time per frame of each stage:
@@ -18,6 +18,7 @@ import numpy as np
 
 from flytrack.io import load_recording
 from flytrack.prior import default_database
+from flytrack.span_search import SpanSearchConfig
 from flytrack.synth import SynthConfig, synthesize
 from flytrack.track import TrackConfig, track_recording
 
@@ -42,8 +43,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--seed", type=int, default=9501)
     ap.add_argument("--one-way", action="store_true", help="track forward only (as --one-way)")
+    ap.add_argument("--no-span-search", action="store_true",
+                    help="no search about the wings' span once done (as --no-span-search)")
     args = ap.parse_args()
-    config = TrackConfig(both_ways=not args.one_way)
+    config = TrackConfig(both_ways=not args.one_way,
+                         span_search=SpanSearchConfig(enabled=not args.no_span_search))
     with tempfile.TemporaryDirectory() as tmp:
         rec_dir = Path(tmp) / "rec"
         synthesize(rec_dir, SynthConfig(frames=args.frames, seed=args.seed, masks=False))

@@ -288,3 +288,37 @@ def test_track_measures_the_body_about_the_clicked_axis_unless_asked(small_recor
             turns[bool(flag)] = json.loads(f.attrs["shape"])["axis_pitch_deg"]
         assert said.startswith("the model's" if flag else "the clicked head-tail line")
     assert turns[True] == 0.0 and 0.0 < abs(turns[False]) < 15.0
+
+
+def test_track_searches_the_wings_about_their_span_unless_asked(small_recording, tmp_path,
+                                                                capsys, monkeypatch):
+    """By default each badly fitting wing's rotation about its span is searched again once
+    the track is done (track.h5 lists the frames it changed); --no-span-search skips it."""
+    import json
+
+    import h5py
+
+    import flytrack.track as T
+
+    seen = []
+    real = T.search_span_rotations
+
+    def spy(rec, result, *a, **kw):
+        seen.append(kw["cfg"].enabled)
+        return real(rec, result, *a, **kw)
+
+    monkeypatch.setattr(T, "search_span_rotations", spy)
+    for flag in ([], ["--no-span-search"]):
+        out = tmp_path / ("off" if flag else "on")
+        code, _, err = run(["track", str(small_recording), "-o", str(out), "--frames", "0:5",
+                            "--one-way", *flag], capsys)
+        assert code == 0, err
+        with h5py.File(out / "track.h5") as f:
+            said = json.loads(f.attrs["options"])["span_search"]
+            changed = json.loads(f.attrs["span_searched"])
+        assert said == ("off" if flag else "wings that fit worse than the median")
+        assert set(changed) == {"left_wing", "right_wing"}
+        assert all(0 <= k < 5 for v in changed.values() for k in v)
+        if flag:
+            assert changed == {"left_wing": [], "right_wing": []}
+    assert seen == [True, False]  # searched for the run without the flag only

@@ -21,6 +21,7 @@ from flytrack.kinematics import body_quaternion, wing_angles, wing_quaternion
 from flytrack.model import FlyModel, FlyShape, make_state
 from flytrack.prior import MotionDatabase, constant_velocity, default_database, read_pose_csv
 from flytrack.register import frame_targets, register, residuals
+from flytrack.span_search import SpanSearchConfig
 from flytrack.synth import SynthConfig, make_trajectory, synthesize
 from flytrack.track import (
     TrackConfig,
@@ -514,9 +515,11 @@ def test_a_wing_turned_about_its_span_is_taken_from_the_backward_pass(flight_rec
     rec = load_recording(flight_recording)
     truth = read_pose_csv(flight_recording / "truth.csv")
     prior = default_database()
-    # in the model's own body frame, as the passes inside the tracker are
+    # in the model's own body frame, as the passes inside the tracker are, and with the
+    # wings as the pass left them (the search about the span comes after both ways)
     one = track_recording(rec, prior=prior,
-                          config=TrackConfig(both_ways=False, click_axis_max_deg=None))
+                          config=TrackConfig(both_ways=False, click_axis_max_deg=None,
+                                             span_search=SpanSearchConfig(enabled=False)))
     assert "both ways" not in one.timing
     # the left wing turned 60 deg about its span for ten frames, as a pass carries a
     # rotation taken wrong at a reversal through a half-stroke
@@ -592,7 +595,10 @@ def test_a_backward_pass_that_loses_the_fly_starts_again_from_the_track(flight_r
 
     rec = load_recording(flight_recording)
     prior = default_database()
-    one = track_recording(rec, prior=prior, config=TrackConfig(both_ways=False))
+    # the first pass as the backward pass meets it (before the search about the span)
+    one = track_recording(rec, prior=prior,
+                          config=TrackConfig(both_ways=False,
+                                             span_search=SpanSearchConfig(enabled=False)))
     assert all(s == "ok" for s in one.status[30:])
     # the pass's start, the track's last frame, given a body turned over 90 deg: the pass
     # is lost there at once (it cannot turn the body back faster than a fly can)

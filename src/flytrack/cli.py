@@ -238,7 +238,8 @@ def _load_prior(prior_files, no_prior):
 
 def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, *,
                auto_init=False, fit_shape=False, keyframes=None, progress=None,
-               keep_turned_over=False, fixed_wings=False, one_way=False, model_axis=False):
+               keep_turned_over=False, fixed_wings=False, one_way=False, model_axis=False,
+               no_span_search=False):
     """Track a recording into ``output``; return (result, paths, seconds).
 
     ``keyframes``: a keyframes.csv to anchor the track on (keyframes.py); ``progress``
@@ -256,10 +257,12 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
     frames = parse_frame_range(frame_spec, rec.n_frames, first=rec.first_frame)
     check_outputs(Path(output), OUTPUTS, overwrite=overwrite)
     prior = _load_prior(prior_files, no_prior)
+    from .span_search import SpanSearchConfig
     from .wingflip import FlipConfig
 
     config = TrackConfig(auto_init=auto_init, fit_shape=fit_shape, fit_wings=not fixed_wings,
-                         flip=FlipConfig(enabled=not keep_turned_over), both_ways=not one_way)
+                         flip=FlipConfig(enabled=not keep_turned_over), both_ways=not one_way,
+                         span_search=SpanSearchConfig(enabled=not no_span_search))
     if model_axis:
         from dataclasses import replace
 
@@ -301,6 +304,7 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
                "wing_rotation": "as fitted" if keep_turned_over else "leading edge leads",
                "wing_outline": "the model's" if fixed_wings else "chord profile fitted",
                "wings": "forward only" if one_way else "better of forward and backward",
+               "span_search": "off" if no_span_search else "wings that fit worse than the median",
                "body_axis": ("the model's" if not result.shape.axis_pitch_deg else
                              "the clicked head-tail line (the model's outline turned "
                              f"{result.shape.axis_pitch_deg:+.1f} deg about the body y axis)")}
@@ -350,19 +354,23 @@ def _status_line(result) -> str:
 @click.option("--one-way", is_flag=True,
               help="Track forward only (about twice as fast): do not also track the "
                    "recording backwards and take each frame's better-fitting wings.")
+@click.option("--no-span-search", is_flag=True,
+              help="Do not search each badly fitting wing's rotation about its span again "
+                   "once the track is done (faster; the angle of attack less accurate).")
 @click.option("--model-axis", is_flag=True,
               help="Measure the body's angles about the model's own axis: do not turn the "
                    "body frame to the head-tail line of the clicked init points.")
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
 def track(recording, output, frame_spec, prior_files, no_prior, auto_init, fit_shape,
-          keyframes, keep_turned_over, fixed_wings, one_way, model_axis, overwrite):
+          keyframes, keep_turned_over, fixed_wings, one_way, no_span_search, model_axis,
+          overwrite):
     """Track the fly's body and wings in RECORDING."""
     result, paths, seconds = _run_track(recording, output, frame_spec, prior_files, no_prior,
                                         overwrite, auto_init=auto_init, fit_shape=fit_shape,
                                         keyframes=keyframes,
                                         keep_turned_over=keep_turned_over,
                                         fixed_wings=fixed_wings, one_way=one_way,
-                                        model_axis=model_axis)
+                                        model_axis=model_axis, no_span_search=no_span_search)
     click.echo(f"tracked {result.n} frames in {seconds:.1f} s ({result.n / seconds:.1f} "
                f"frames/s): {_status_line(result)}")
     if result.message:

@@ -220,7 +220,8 @@ class ReviewSession:
                        keyframes=keyframes, progress=progress,
                        keep_turned_over=options.get("wing_rotation") == "as fitted",
                        fixed_wings=options.get("wing_outline") == "the model's",
-                       one_way=options.get("wings") == "forward only")
+                       one_way=options.get("wings") == "forward only",
+                       no_span_search=options.get("span_search") == "off")
             shutil.copy2(keyframes, dest / "keyframes.csv")
             self.load(dest)
         except (FlytrackError, OSError) as exc:

@@ -746,13 +746,14 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
         t0 = time.perf_counter()
         result = _wings_both_ways(rec, result, prior, cfg, segs, progress, back_first)
         result.timing["both ways"] = time.perf_counter() - t0
-    if cfg.span_search.enabled and not result.message:
+    if not result.message:  # (when it is off, it says no frame was changed)
         t0 = time.perf_counter()
         result = search_span_rotations(rec, result, segs, filter_cfg=cfg.filter,
                                        register_cfg=cfg.register, cfg=cfg.span_search,
                                        read_workers=cfg.read_workers,
                                        process=cfg.segment_process)
-        result.timing["span search"] = time.perf_counter() - t0
+        if cfg.span_search.enabled:
+            result.timing["span search"] = time.perf_counter() - t0
     result = with_cut_flagged(flip_result(result, cfg.flip), cfg.quality)
     if clicked is None or cfg.click_axis_max_deg is None:
         return result
