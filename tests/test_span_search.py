@@ -109,7 +109,13 @@ def test_a_finished_track_is_searched_where_a_wing_fits_worse_than_the_tracks_wi
     rc = RegisterConfig(search_px=10.0)
     out = search_span_rotations(rec, result, make_segmenters(rec, SegmentConfig()),
                                 filter_cfg=FilterConfig(), register_cfg=rc,
-                                cfg=SpanSearchConfig(), read_workers=0)
+                                cfg=SpanSearchConfig(workers=1), read_workers=0)
+    # the frames fitted in two processes: the same result
+    two = search_span_rotations(rec, result, make_segmenters(rec, SegmentConfig()),
+                                filter_cfg=FilterConfig(), register_cfg=rc,
+                                cfg=SpanSearchConfig(workers=2), read_workers=0)
+    np.testing.assert_array_equal(two.state, out.state)
+    assert two.span_searched == out.span_searched
     assert 3 in out.span_searched["right_wing"]
     # every wing where it is: the one turned back, the others left or moved within a few deg
     for k in range(n):

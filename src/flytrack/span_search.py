@@ -26,6 +26,9 @@ frame's change does not feed the next frame's prediction, and the track's status
 from __future__ import annotations
 
 import copy
+import multiprocessing
+import sys
+import threading
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -47,6 +50,9 @@ class SpanSearchConfig:
     ratio: float = 1.0
     gain: float = 0.1
     iterations: int = 5
+    #: processes fitting the frames (each frame's search is independent of the others';
+    #: 0 or 1: in the caller's; the results are the same either way)
+    workers: int = 2
 
 
 def part_residual_px(model: FlyModel, x: np.ndarray, corr, group: str) -> tuple[float, int]:
@@ -113,17 +119,15 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
     model = registration_model(result.shape)
     P = process_noise(filter_cfg, 1.0 / result.fps)
 
-    def frames(which):
-        for k, targets in segmented_frames(rec, sorted(which), copy.deepcopy(segs),
-                                           register_cfg, read_workers=read_workers,
-                                           process=process):
-            yield k, (lambda z, t=targets: register(model, z, rec.cameras, t, register_cfg))
+    def segmented(which):
+        return segmented_frames(rec, sorted(which), copy.deepcopy(segs), register_cfg,
+                                read_workers=read_workers, process=process)
 
     # each wing's own edges at the track's poses, and how well the track's wings fit
     fits = {}
-    for k, correspond in frames(rows):
+    for k, targets in segmented(rows):
         x = result.state[rows[int(k)]]
-        corr = correspond(x)
+        corr = register(model, x, rec.cameras, targets, register_cfg)
         for side in WING_SIDES:
             r, n = part_residual_px(model, x, corr, side)
             if n:
@@ -136,10 +140,50 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
         if r > worse:
             todo.setdefault(k, []).append(side)
     state = result.state.copy()
-    for k, correspond in frames(todo):
-        i = rows[int(k)]
-        state[i], changed = search_frame(model, state[i], correspond, P, filter_cfg, cfg,
-                                         [s for s in WING_SIDES if s in todo[int(k)]])
+    work = (model, rec.cameras, P, filter_cfg, register_cfg, cfg)
+    jobs = ((int(k), state[rows[int(k)]], targets,
+             [s for s in WING_SIDES if s in todo[int(k)]]) for k, targets in segmented(todo))
+    for k, x, changed in _searched(work, jobs, cfg.workers if len(todo) > 1 else 1):
+        state[rows[k]] = x
         for s in changed:
-            out[s].append(int(k))
+            out[s].append(k)
     return replace(result, state=state, span_searched=out)
+
+
+_WORK = None  # what every frame's search needs, for the processes forked to do it
+
+
+def _search_job(job):
+    """One frame's search (:func:`search_frame`): (frame, state, wings changed)."""
+    model, cameras, P, filter_cfg, register_cfg, cfg = _WORK
+    k, x, targets, sides = job
+
+    def correspond(z):
+        return register(model, z, cameras, targets, register_cfg)
+
+    x, changed = search_frame(model, x, correspond, P, filter_cfg, cfg, sides)
+    return k, x, changed
+
+
+def _can_fork() -> bool:
+    """Whether worker processes can be forked from here: on Linux, from the main thread
+    (a fork from another thread can copy a lock it holds into the child) and not from a
+    daemonic process (a batch worker), which cannot have children."""
+    return (sys.platform.startswith("linux")
+            and threading.current_thread() is threading.main_thread()
+            and not multiprocessing.current_process().daemon)
+
+
+def _searched(work, jobs, workers: int):
+    """The results of :func:`_search_job` for ``jobs``, in order, from ``workers`` forked
+    processes where possible (the frames are segmented here, in order, as ever)."""
+    global _WORK
+    _WORK = work
+    try:
+        if workers <= 1 or not _can_fork():
+            yield from map(_search_job, jobs)
+            return
+        with multiprocessing.get_context("fork").Pool(workers) as pool:
+            yield from pool.imap(_search_job, jobs)
+    finally:
+        _WORK = None
