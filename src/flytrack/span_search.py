@@ -7,7 +7,7 @@ iterations, it stays there; fitted from the wing turned back, it settles at the 
 and its own edges fit it better (a lower mean residual) than the wrong minimum's. The
 whole fit's residual does not tell the two apart: the body's edges, many more and fitted
 alike in both, hide the wing's difference (measured: README, "Where the angle of attack
-is wrong").
+was wrong, and the search about the span").
 
 So in a finished track, each fitted frame is registered once more, and each wing whose
 own edges fit worse than ``ratio`` times the median of every fitted frame's wing residuals
@@ -38,7 +38,8 @@ from .filter import FilterConfig, process_noise, update
 from .model import WING_SIDES, WING_SLICES, FlyModel
 from .register import GROUP_INDEX, RegisterConfig, register, residuals
 
-__all__ = ["SpanSearchConfig", "part_residual_px", "search_span_rotations", "turned_about_span"]
+__all__ = ["SpanSearchConfig", "part_residual_px", "search_frame", "search_span_rotations",
+           "turned_about_span"]
 
 
 @dataclass(frozen=True)
