@@ -20,7 +20,11 @@ its edges behind the body fits the few it keeps well).
 
 Done once the track is whole (after the two passes' choice, before the turn-over about the
 span is resolved, which is blind to this: a turn of 180 deg leaves the silhouette), a
-frame's change does not feed the next frame's prediction, and the track's statuses stand.
+frame's change does not feed the next frame's prediction, and the track's statuses and
+fit measures (residual, overlap, covariance) stand as the passes left them. The frames'
+searches are independent, so they run in ``workers`` forked processes where that is
+possible (Linux, the main thread, not a daemonic batch worker); the frames are still read
+and segmented here, in order, so the result is the same either way.
 """
 
 from __future__ import annotations
