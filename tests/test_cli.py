@@ -269,23 +269,32 @@ def test_track_can_go_forward_only(small_recording, tmp_path, capsys, monkeypatc
     assert seen == [6]  # once, for the run without the flag
 
 
-def test_track_measures_the_body_about_the_clicked_axis_unless_asked(small_recording, tmp_path,
-                                                                     capsys):
-    """By default the body frame is turned to the clicks' head-tail line (track.h5's shape
-    says by how much); --model-axis keeps the model's own axis."""
+def _tracked_attrs(recording, out, args, capsys) -> dict:
+    """``flytrack track RECORDING -o OUT ARGS`` (which must succeed) and its track.h5's
+    attributes, the JSON ones decoded."""
     import json
 
     import h5py
 
+    code, _, err = run(["track", str(recording), "-o", str(out), *args], capsys)
+    assert code == 0, err
+    with h5py.File(out / "track.h5") as f:
+        return {k: json.loads(v) if k in ("options", "shape", "span_searched") else v
+                for k, v in f.attrs.items()}
+
+
+def test_track_measures_the_body_about_the_clicked_axis_unless_asked(small_recording, tmp_path,
+                                                                     capsys):
+    """By default the body frame is turned to the clicks' head-tail line (track.h5's shape
+    says by how much); --model-axis keeps the model's own axis."""
+
+
     turns = {}
     for flag in ([], ["--model-axis"]):
-        out = tmp_path / ("model" if flag else "clicked")
-        code, _, err = run(["track", str(small_recording), "-o", str(out), "--frames", "0:4",
-                            "--one-way", *flag], capsys)
-        assert code == 0, err
-        with h5py.File(out / "track.h5") as f:
-            said = json.loads(f.attrs["options"])["body_axis"]
-            turns[bool(flag)] = json.loads(f.attrs["shape"])["axis_pitch_deg"]
+        attrs = _tracked_attrs(small_recording, tmp_path / ("model" if flag else "clicked"),
+                               ["--frames", "0:4", "--one-way", *flag], capsys)
+        said = attrs["options"]["body_axis"]
+        turns[bool(flag)] = attrs["shape"]["axis_pitch_deg"]
         assert said.startswith("the model's" if flag else "the clicked head-tail line")
     assert turns[True] == 0.0 and 0.0 < abs(turns[False]) < 15.0
 
@@ -294,9 +303,7 @@ def test_track_searches_the_wings_about_their_span_unless_asked(small_recording,
                                                                 capsys, monkeypatch):
     """By default each badly fitting wing's rotation about its span is searched again once
     the track is done (track.h5 lists the frames it changed); --no-span-search skips it."""
-    import json
 
-    import h5py
 
     import flytrack.track as T
 
@@ -309,13 +316,9 @@ def test_track_searches_the_wings_about_their_span_unless_asked(small_recording,
 
     monkeypatch.setattr(T, "search_span_rotations", spy)
     for flag in ([], ["--no-span-search"]):
-        out = tmp_path / ("off" if flag else "on")
-        code, _, err = run(["track", str(small_recording), "-o", str(out), "--frames", "0:5",
-                            "--one-way", *flag], capsys)
-        assert code == 0, err
-        with h5py.File(out / "track.h5") as f:
-            said = json.loads(f.attrs["options"])["span_search"]
-            changed = json.loads(f.attrs["span_searched"])
+        attrs = _tracked_attrs(small_recording, tmp_path / ("off" if flag else "on"),
+                               ["--frames", "0:5", "--one-way", *flag], capsys)
+        said, changed = attrs["options"]["span_search"], attrs["span_searched"]
         assert said == ("off" if flag else "wings that fit worse than the median")
         assert set(changed) == {"left_wing", "right_wing"}
         assert all(0 <= k < 5 for v in changed.values() for k in v)
