@@ -262,11 +262,9 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
 
     config = TrackConfig(auto_init=auto_init, fit_shape=fit_shape, fit_wings=not fixed_wings,
                          flip=FlipConfig(enabled=not keep_turned_over), both_ways=not one_way,
-                         span_search=SpanSearchConfig(enabled=not no_span_search))
-    if model_axis:
-        from dataclasses import replace
-
-        config = replace(config, click_axis_max_deg=None)
+                         span_search=SpanSearchConfig(enabled=not no_span_search),
+                         click_axis_max_deg=None if model_axis else
+                         TrackConfig.click_axis_max_deg)
     kfs = None
     if keyframes is not None:
         from .errors import RecordingError

@@ -36,11 +36,11 @@ import threading
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from .filter import FilterConfig, process_noise, update
+from .filter import FilterConfig, mean_residual_px, process_noise, update
 from .model import WING_SIDES, WING_SLICES, FlyModel
-from .register import GROUP_INDEX, RegisterConfig, register, residuals
+from .register import GROUP_INDEX, RegisterConfig, register
+from .wingflip import turn_about_span
 
 __all__ = ["SpanSearchConfig", "part_residual_px", "search_frame", "search_span_rotations",
            "turned_about_span"]
@@ -64,19 +64,14 @@ def part_residual_px(model: FlyModel, x: np.ndarray, corr, group: str) -> tuple[
     """The mean point-to-ray residual (px) at state x of one part group's own edges
     (register.GROUPS: the body or a wing), and how many edges it has (NaN, 0 without)."""
     sel = corr.group == GROUP_INDEX[group]
-    if not sel.any():
-        return float("nan"), 0
-    sub = corr.select(sel)
-    r = np.linalg.norm(residuals(model, x[None], sub)[0], axis=1) / sub.mm_per_px
-    return float(np.mean(r)), int(sel.sum())
+    return mean_residual_px(model, x, corr.select(sel)), int(sel.sum())
 
 
 def turned_about_span(x: np.ndarray, side: str, deg: float) -> np.ndarray:
     """The state with one wing turned by ``deg`` about its own span (the wing frame's y)."""
     out = np.array(x, float)
     sl = WING_SLICES[side]
-    out[sl] = (Rotation.from_quat(out[sl]) * Rotation.from_rotvec([0.0, np.deg2rad(deg), 0.0])
-               ).as_quat()
+    out[sl] = turn_about_span(out[sl], deg)
     return out
 
 
@@ -86,8 +81,10 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
     searched again (see the module), and the wings whose search changed it."""
     fit = replace(fcfg, iterations=cfg.iterations)
     changed = []
+    again = None  # the refit from x, while x is the frame's pose
     for side in sides:
-        again = update(model, x, P, correspond, fit)
+        if again is None:
+            again = update(model, x, P, correspond, fit)
         base, n = part_residual_px(model, again.x, again.corr, side)
         if not n:
             continue
@@ -98,7 +95,7 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
             if m >= 0.5 * n and r < best_r:
                 best, best_r = cand.x, r
         if best is not None:
-            x = best
+            x, again = best, None
             changed.append(side)
     return x, changed
 

@@ -31,9 +31,9 @@ from scipy.spatial.transform import Rotation
 from .kinematics import angle_of_attack, wing_vectors
 from .model import WING_SIDES, WING_SLICES
 
-__all__ = ["FlipConfig", "flip_result", "resolve_wing_flips", "turn_over", "wing_flip_path"]
+__all__ = ["FlipConfig", "flip_result", "resolve_wing_flips", "turn_about_span", "turn_over",
+           "wing_flip_path"]
 
-_HALF_TURN = Rotation.from_rotvec([0.0, np.pi, 0.0])  # about the wing frame's span (y)
 
 
 @dataclass(frozen=True)
@@ -57,10 +57,17 @@ class FlipConfig:
         return self.switch_frames / 180.0
 
 
+def turn_about_span(q: np.ndarray, deg: float) -> np.ndarray:
+    """Wing quaternions (..., 4) turned by ``deg`` about their own span (the wing frame's
+    y axis)."""
+    q = np.asarray(q, float)
+    turn = Rotation.from_rotvec([0.0, np.deg2rad(deg), 0.0])
+    return (Rotation.from_quat(q.reshape(-1, 4)) * turn).as_quat().reshape(q.shape)
+
+
 def turn_over(q: np.ndarray) -> np.ndarray:
     """Wing quaternions (..., 4) turned 180 deg about their own span."""
-    q = np.asarray(q, float)
-    return (Rotation.from_quat(q.reshape(-1, 4)) * _HALF_TURN).as_quat().reshape(q.shape)
+    return turn_about_span(q, 180.0)
 
 
 def _frame_weights(qw: np.ndarray, side: str, cfg: FlipConfig) -> np.ndarray:
