@@ -16,7 +16,9 @@ the worse half) is fitted three times: from where it is, and turned about its sp
 of ``offsets_deg``, the rest of the pose held to the track's by the process noise of one
 frame. A turned fit replaces the track's pose where its wing's edges fit ``gain`` (a
 fraction) better than the refit's, with at least half as many of them (a wing that hides
-its edges behind the body fits the few it keeps well).
+its edges behind the body fits the few it keeps well). The wings so changed are searched
+again from their new pose, up to ``rounds`` searches in all: a wing further off than one
+offset gets there in two.
 
 Done once the track is whole (after the two passes' choice, before the turn-over about the
 span is resolved, which is blind to this: a turn of 180 deg leaves the silhouette), a
@@ -58,6 +60,9 @@ class SpanSearchConfig:
     #: processes fitting the frames (each frame's search is independent of the others';
     #: 0 or 1: in the caller's; the results are the same either way)
     workers: int = 2
+    #: searches in all: the wings a search changed are searched again from where it put
+    #: them (a wing further off than one offset needs two), until none changes
+    rounds: int = 3
 
 
 def part_residual_px(model: FlyModel, x: np.ndarray, corr, group: str) -> tuple[float, int]:
@@ -145,10 +150,20 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
     work = (model, rec.cameras, P, filter_cfg, register_cfg, cfg)
     jobs = ((int(k), state[rows[int(k)]], targets,
              [s for s in WING_SIDES if s in todo[int(k)]]) for k, targets in segmented(todo))
-    for k, x, changed in _searched(work, jobs, cfg.workers if len(todo) > 1 else 1):
-        state[rows[k]] = x
-        for s in changed:
-            out[s].append(k)
+    for done in range(max(1, cfg.rounds)):
+        if done:  # again, the wings the last round changed, from where it put them
+            jobs = ((k, state[rows[k]], targets, todo[k]) for k, targets in segmented(todo))
+        again = {}
+        for k, x, changed in _searched(work, jobs, cfg.workers if len(todo) > 1 else 1):
+            state[rows[k]] = x
+            if changed:
+                again[k] = changed
+            for s in changed:
+                out[s].append(k)
+        todo = again
+        if not todo:
+            break
+    out = {s: sorted(set(v)) for s, v in out.items()}
     return replace(result, state=state, span_searched=out)
 
 
