@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from hypothesis import given
@@ -14,6 +17,7 @@ from flytrack.io import load_recording
 from flytrack.kinematics import wing_angles, wing_quaternion, wing_vectors
 from flytrack.model import FlyShape
 from flytrack.prior import read_pose_csv
+from flytrack.recover import mean_iou, part_masks, silhouette_iou
 from flytrack.register import RegisterConfig, frame_targets, register
 from flytrack.segment import SegmentConfig, make_segmenters
 from flytrack.span_search import (
@@ -21,6 +25,8 @@ from flytrack.span_search import (
     search_frame,
     search_span_rotations,
     turned_about_span,
+    turned_in_plane,
+    two_view_axis,
 )
 from flytrack.synth import SynthConfig, synthesize
 from flytrack.track import TrackResult
@@ -127,3 +133,101 @@ def test_a_finished_track_is_searched_where_a_wing_fits_worse_than_the_tracks_wi
                                 filter_cfg=FilterConfig(), register_cfg=rc,
                                 cfg=SpanSearchConfig(enabled=False), read_workers=0)
     np.testing.assert_array_equal(off.state, state)
+
+
+unit = st.lists(st.floats(-1, 1), min_size=3, max_size=3).map(np.array).filter(
+    lambda v: np.linalg.norm(v) > 0.1).map(lambda v: v / np.linalg.norm(v))
+
+
+@given(st.floats(-80, 80), st.floats(-40, 40), st.floats(10, 170), unit, st.floats(-90, 90),
+       sides)
+def test_a_wing_turned_in_a_plane_turns_its_span_about_the_planes_normal(stroke, dev, psi,
+                                                                         axis, deg, side):
+    x = np.zeros(15)
+    x[3:7] = Rotation.from_euler("ZYX", [30.0, 40.0, -20.0], degrees=True).as_quat()
+    x[7:11] = wing_quaternion(*np.deg2rad([stroke, dev, psi]), "left_wing")
+    x[11:15] = wing_quaternion(*np.deg2rad([stroke, dev, psi]), "right_wing")
+    y = turned_in_plane(x, side, axis, deg)
+    sl = slice(7, 11) if side == "left_wing" else slice(11, 15)
+    other = slice(11, 15) if side == "left_wing" else slice(7, 11)
+    np.testing.assert_array_equal(y[:7], x[:7])  # the body and the other wing stay
+    np.testing.assert_array_equal(y[other], x[other])
+    body = Rotation.from_quat(x[3:7])
+    # the wing, seen from the world, turned by deg about the axis
+    before = body * Rotation.from_quat(x[sl])
+    after = body * Rotation.from_quat(y[sl])
+    turn = after * before.inv()
+    np.testing.assert_allclose(turn.as_rotvec(), np.deg2rad(deg) * axis, atol=1e-7)
+    assert _turn_deg(turned_in_plane(y, side, axis, -deg)[sl], x[sl]) < 1e-6  # and back
+
+
+def _fake_corr(counts):
+    cams = np.concatenate([np.full(n, c) for c, n in enumerate(counts)]).astype(int)
+    return SimpleNamespace(camera=cams, group=np.full(len(cams), 2))  # the right wing's
+
+
+def test_the_plane_of_two_views_is_found_only_where_two_views_see_the_wing_along_it():
+    model = registration_model(FlyShape())
+    x = np.zeros(15)
+    x[3:7] = [0.0, 0.0, 0.0, 1.0]
+    x[7:11] = wing_quaternion(0.0, 0.0, np.pi / 2, "left_wing")
+    x[11:15] = wing_quaternion(0.0, 0.0, np.pi / 2, "right_wing")  # span along +y
+    hinge = model.transform(x, "right_wing", np.zeros((1, 3)))[0]
+    # cameras 0 and 1 span the plane z = hinge z (it holds the span); camera 2 looks down
+    cams = [SimpleNamespace(center=hinge + d) for d in ([100.0, 0, 0], [0, -100.0, 0],
+                                                        [0, 0, -100.0])]
+    cfg = SpanSearchConfig()
+    normal = two_view_axis(model, x, _fake_corr([20, 20, 0]), "right_wing", cams, cfg)
+    np.testing.assert_allclose(np.abs(normal), [0.0, 0.0, 1.0], atol=1e-9)
+    assert two_view_axis(model, x, _fake_corr([20, 20, 20]), "right_wing", cams, cfg) is None
+    assert two_view_axis(model, x, _fake_corr([20, 20, 3]), "right_wing", cams, cfg) is not None
+    assert two_view_axis(model, x, _fake_corr([20, 0, 0]), "right_wing", cams, cfg) is None
+    # cameras 0 and 2 span the plane y = hinge y, across the span: not along it
+    assert two_view_axis(model, x, _fake_corr([20, 0, 20]), "right_wing", cams, cfg) is None
+    off = replace(cfg, plane_offsets_deg=())
+    assert two_view_axis(model, x, _fake_corr([20, 20, 0]), "right_wing", cams, off) is None
+
+
+@pytest.fixture(scope="module")
+def two_views(tmp_path_factory):
+    out = tmp_path_factory.mktemp("span2") / "rec"
+    # a take-off's first frames: both wings' spans close to the plane of the two views
+    synthesize(out, SynthConfig(scenario="takeoff", fly="model", frames=3, size=320,
+                                fly_px=80.0, seed=32, cameras=2, noise=0.0, motion_blur=False,
+                                defocus=False, masks=False))
+    rec = load_recording(out)
+    return rec, read_pose_csv(out / "truth.csv"), registration_model(FlyShape())
+
+
+def test_a_wing_two_views_see_along_their_plane_is_turned_back_where_it_covers_them(two_views):
+    rec, truth, model = two_views
+    P = process_noise(FilterConfig(), 1.0 / rec.fps)
+    cfg = SpanSearchConfig()
+    tried = 0
+    for k in (1,):
+        targets = frame_targets(rec, k, search_px=10.0)
+
+        def correspond(z, t=targets):
+            return register(model, z, rec.cameras, t)
+
+        def overlap(z, t=targets):
+            return mean_iou(silhouette_iou(part_masks(model, z, rec.cameras, t), t))
+
+        for side, sl in (("left_wing", slice(7, 11)), ("right_wing", slice(11, 15))):
+            axis = two_view_axis(model, truth[k], correspond(truth[k]), side, rec.cameras, cfg)
+            if axis is None:
+                continue
+            start = turned_in_plane(truth[k], side, axis, 40.0)
+            fit = update(model, start, P, correspond, FilterConfig(iterations=10, full_every=1))
+            if _turn_deg(fit.x[sl], truth[k][sl]) < 20:
+                continue  # the fit found it by itself
+            tried += 1
+            x, changed = search_frame(model, fit.x, correspond, P, FilterConfig(), cfg, [side],
+                                      rec.cameras, overlap)
+            assert changed == [side]
+            for _ in range(cfg.rounds - 1):  # as the track's search does: again while it moves
+                if changed:
+                    x, changed = search_frame(model, x, correspond, P, FilterConfig(), cfg,
+                                              [side], rec.cameras, overlap)
+            assert _turn_deg(x[sl], truth[k][sl]) < 10
+    assert tried  # the recording has such a wing

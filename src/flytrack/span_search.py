@@ -20,6 +20,14 @@ its edges behind the body fits the few it keeps well). The wings so changed are 
 again from their new pose, up to ``rounds`` searches in all: a wing further off than one
 offset gets there in two.
 
+Two views see a wing whose span lies close to the plane through its hinge and their two
+cameras along the same image lines in both: a turn of the span within that plane moves
+its silhouettes only along those lines, so its edges fit a wrong stroke about as well as
+the right one (a two-camera rig, or a fly that has left a view). Such a wing is searched
+whatever its residual, first turned in that plane by each of ``plane_offsets_deg``, a
+turned fit taken where the model's silhouettes overlap the foreground better by
+``plane_gain`` (IoU); then about its span as above.
+
 Done once the track is whole (after the two passes' choice, before the turn-over about the
 span is resolved, which is blind to this: a turn of 180 deg leaves the silhouette), a
 frame's change does not feed the next frame's prediction, and the track's statuses and
@@ -41,11 +49,12 @@ import numpy as np
 
 from .filter import FilterConfig, mean_residual_px, process_noise, update
 from .model import WING_SIDES, WING_SLICES, FlyModel
+from .recover import mean_iou, part_masks, silhouette_iou
 from .register import GROUP_INDEX, RegisterConfig, register
 from .wingflip import turn_about_span
 
 __all__ = ["SpanSearchConfig", "part_residual_px", "search_frame", "search_span_rotations",
-           "turned_about_span"]
+           "turned_about_span", "turned_in_plane", "two_view_axis"]
 
 
 @dataclass(frozen=True)
@@ -63,6 +72,17 @@ class SpanSearchConfig:
     #: searches in all: the wings a search changed are searched again from where it put
     #: them (a wing further off than one offset needs two), until none changes
     rounds: int = 3
+    #: a wing whose edges are in two views only, its span within ``plane_deg`` of the
+    #: plane through its hinge and those two cameras, is searched whatever its residual,
+    #: also turned by each of ``plane_offsets_deg`` about that plane's normal: within the
+    #: plane the two views' silhouettes lie along the same image lines and show where the
+    #: span points only by their length (() or a plane_deg of 0: not)
+    plane_offsets_deg: tuple[float, ...] = (-60.0, -40.0, -20.0, 20.0, 40.0, 60.0)
+    plane_deg: float = 30.0
+    #: by how much (IoU) the turned fit's silhouettes must overlap the foreground better
+    plane_gain: float = 0.01
+    #: edges a view needs of a wing to count as seeing it
+    plane_min_edges: int = 5
 
 
 def part_residual_px(model: FlyModel, x: np.ndarray, corr, group: str) -> tuple[float, int]:
@@ -80,16 +100,73 @@ def turned_about_span(x: np.ndarray, side: str, deg: float) -> np.ndarray:
     return out
 
 
+def turned_in_plane(x: np.ndarray, side: str, axis: np.ndarray, deg: float) -> np.ndarray:
+    """The state with one wing turned by ``deg`` about the world direction ``axis`` (unit,
+    through its hinge), the body where it is."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.array(x, float)
+    sl = WING_SLICES[side]
+    body = Rotation.from_quat(out[3:7])
+    turn = Rotation.from_rotvec(np.deg2rad(deg) * body.inv().apply(axis))
+    out[sl] = (turn * Rotation.from_quat(out[sl])).as_quat()
+    return out
+
+
+def two_view_axis(model: FlyModel, x: np.ndarray, corr, side: str, cameras,
+                  cfg: SpanSearchConfig) -> np.ndarray | None:
+    """The normal (world, unit) of the plane through the wing's hinge and the two cameras
+    that see it, where only two views have ``plane_min_edges`` of its edges and its span
+    lies within ``plane_deg`` of that plane; None otherwise."""
+    if not cfg.plane_offsets_deg or cfg.plane_deg <= 0 or cameras is None:
+        return None
+    counts = np.bincount(corr.camera[corr.group == GROUP_INDEX[side]],
+                         minlength=len(cameras))
+    views = np.flatnonzero(counts >= cfg.plane_min_edges)
+    if len(views) != 2:
+        return None
+    ends = model.transform(x, side, np.array([[0.0, 0.0, 0.0], [0.0, WING_SIDES[side], 0.0]]))
+    hinge, span = ends[0], ends[1] - ends[0]
+    normal = np.cross(cameras[views[0]].center - hinge, cameras[views[1]].center - hinge)
+    size = np.linalg.norm(normal) * np.linalg.norm(span)
+    if not size > 0:
+        return None
+    normal = normal / np.linalg.norm(normal)
+    if abs(float(span @ normal)) / np.linalg.norm(span) > np.sin(np.deg2rad(cfg.plane_deg)):
+        return None
+    return normal
+
+
 def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
-                 fcfg: FilterConfig, cfg: SpanSearchConfig, sides) -> tuple[np.ndarray, list[str]]:
+                 fcfg: FilterConfig, cfg: SpanSearchConfig, sides,
+                 cameras=None, overlap=None) -> tuple[np.ndarray, list[str]]:
     """One frame's state with the rotation about the span of each wing of ``sides``
-    searched again (see the module), and the wings whose search changed it."""
+    searched again (see the module), and, with ``cameras`` and ``overlap`` (a state's mean
+    silhouette IoU), where two views only see it along their plane
+    (:func:`two_view_axis`), its turn in that plane; and the wings whose search changed
+    it."""
     fit = replace(fcfg, iterations=cfg.iterations)
     changed = []
     again = None  # the refit from x, while x is the frame's pose
     for side in sides:
         if again is None:
             again = update(model, x, P, correspond, fit)
+        axis = (None if overlap is None else
+                two_view_axis(model, again.x, again.corr, side, cameras, cfg))
+        if axis is not None:
+            # along the plane the wing's edges fit a wrong turn as well as the right one
+            # (they lie along the same lines): what tells is how much of the silhouettes
+            # the model covers
+            best, best_o = None, overlap(again.x) + cfg.plane_gain
+            for deg in cfg.plane_offsets_deg:
+                cand = update(model, x, P, correspond, fit,
+                              x_start=turned_in_plane(x, side, axis, deg))
+                o = overlap(cand.x)
+                if o > best_o:
+                    best, best_o = cand, o
+            if best is not None:
+                x, again = best.x, best
+                changed.append(side)
         base, n = part_residual_px(model, again.x, again.corr, side)
         if not n:
             continue
@@ -101,7 +178,8 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
                 best, best_r = cand.x, r
         if best is not None:
             x, again = best, None
-            changed.append(side)
+            if side not in changed:
+                changed.append(side)
     return x, changed
 
 
@@ -131,7 +209,7 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
                                 read_workers=read_workers, process=process)
 
     # each wing's own edges at the track's poses, and how well the track's wings fit
-    fits = {}
+    fits, planar = {}, set()
     for k, targets in segmented(rows):
         x = result.state[rows[int(k)]]
         corr = register(model, x, rec.cameras, targets, register_cfg)
@@ -139,12 +217,14 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
             r, n = part_residual_px(model, x, corr, side)
             if n:
                 fits[(int(k), side)] = r
+                if two_view_axis(model, x, corr, side, rec.cameras, cfg) is not None:
+                    planar.add((int(k), side))
     if not fits:
         return replace(result, span_searched=out)
     worse = cfg.ratio * float(np.median(list(fits.values())))
     todo = {}
     for (k, side), r in fits.items():
-        if r > worse:
+        if r > worse or (k, side) in planar:
             todo.setdefault(k, []).append(side)
     state = result.state.copy()
     work = (model, rec.cameras, P, filter_cfg, register_cfg, cfg)
@@ -178,7 +258,11 @@ def _search_job(job):
     def correspond(z):
         return register(model, z, cameras, targets, register_cfg)
 
-    x, changed = search_frame(model, x, correspond, P, filter_cfg, cfg, sides)
+    def overlap(z):
+        return mean_iou(silhouette_iou(part_masks(model, z, cameras, targets), targets))
+
+    x, changed = search_frame(model, x, correspond, P, filter_cfg, cfg, sides, cameras,
+                              overlap)
     return k, x, changed
 
 
