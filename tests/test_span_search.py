@@ -17,6 +17,7 @@ from flytrack.io import load_recording
 from flytrack.kinematics import wing_angles, wing_quaternion, wing_vectors
 from flytrack.model import FlyShape
 from flytrack.prior import read_pose_csv
+from flytrack.quality import EVIDENCE, PART_STATUS_COLUMNS, QualityConfig, tracking_rules
 from flytrack.recover import mean_iou, part_masks, silhouette_iou
 from flytrack.register import RegisterConfig, frame_targets, register
 from flytrack.segment import SegmentConfig, make_segmenters
@@ -107,19 +108,25 @@ def test_a_finished_track_is_searched_where_a_wing_fits_worse_than_the_tracks_wi
     n = len(truth)
     state = truth.copy()
     state[3] = turned_about_span(truth[3], "right_wing", 50.0)
+    status = ["ok"] * n
+    status[3] = "poor_fit"  # as a pass judged the turned wing
+    parts = {c: ["ok"] * n for c in PART_STATUS_COLUMNS}
+    parts["right_wing_status"][3] = "poor_fit"
     result = TrackResult(
         frames=np.arange(n), fps=rec.fps, state=state, covariance=np.zeros((n, 15, 15)),
         residual_px=np.ones(n), correspondences=np.ones((n, 3), int), iou=np.ones((n, 3)),
-        status=["ok"] * n, iterations=np.ones(n, int), used_prior=np.zeros(n, bool),
-        shape=FlyShape(), camera_names=rec.camera_names, timing={})
+        status=status, iterations=np.ones(n, int), used_prior=np.zeros(n, bool),
+        shape=FlyShape(), camera_names=rec.camera_names, timing={}, part_status=parts,
+        evidence={name: np.full(n, np.nan) for name in EVIDENCE})
     rc = RegisterConfig(search_px=10.0)
+    rules = tracking_rules(QualityConfig())
     out = search_span_rotations(rec, result, make_segmenters(rec, SegmentConfig()),
                                 filter_cfg=FilterConfig(), register_cfg=rc,
-                                cfg=SpanSearchConfig(workers=1), read_workers=0)
+                                cfg=SpanSearchConfig(workers=1), read_workers=0, rules=rules)
     # the frames fitted in two processes: the same result
     two = search_span_rotations(rec, result, make_segmenters(rec, SegmentConfig()),
                                 filter_cfg=FilterConfig(), register_cfg=rc,
-                                cfg=SpanSearchConfig(workers=2), read_workers=0)
+                                cfg=SpanSearchConfig(workers=2), read_workers=0, rules=rules)
     np.testing.assert_array_equal(two.state, out.state)
     assert two.span_searched == out.span_searched
     assert 3 in out.span_searched["right_wing"]
@@ -127,8 +134,17 @@ def test_a_finished_track_is_searched_where_a_wing_fits_worse_than_the_tracks_wi
     for k in range(n):
         for sl in (slice(7, 11), slice(11, 15)):
             assert _turn_deg(out.state[k, sl], truth[k, sl]) < 5
-    for k in set(range(n)) - set(out.span_searched["left_wing"] + out.span_searched["right_wing"]):
+    moved = set(out.span_searched["left_wing"] + out.span_searched["right_wing"])
+    for k in set(range(n)) - moved:
         np.testing.assert_array_equal(out.state[k], truth[k])
+        # a frame the search left is judged as the passes left it
+        assert out.status[k] == "ok" and out.residual_px[k] == 1.0
+        assert np.isnan(out.evidence["right_wing_precision"][k])
+    # the frame it turned back is judged again at its new pose: ok, its measures its own
+    assert out.status[3] == "ok" and out.part_status["right_wing_status"][3] == "ok"
+    assert out.evidence["right_wing_precision"][3] > 0.8
+    assert 0 < out.residual_px[3] < 1.0 and np.all(out.iou[3] > 0.6)
+    assert out.correspondences[3].sum() > 3
     off = search_span_rotations(rec, result, make_segmenters(rec, SegmentConfig()),
                                 filter_cfg=FilterConfig(), register_cfg=rc,
                                 cfg=SpanSearchConfig(enabled=False), read_workers=0)

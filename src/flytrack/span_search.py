@@ -30,8 +30,9 @@ turned fit taken where the model's silhouettes overlap the foreground better by
 
 Done once the track is whole (after the two passes' choice, before the turn-over about the
 span is resolved, which is blind to this: a turn of 180 deg leaves the silhouette), a
-frame's change does not feed the next frame's prediction, and the track's statuses and
-fit measures (residual, overlap, covariance) stand as the passes left them. The frames'
+frame's change does not feed the next frame's prediction. A frame it changed is judged
+again at its new pose, as the tracker judges its fits (evidence, residual, overlap,
+statuses; its covariance stays the pass's). The frames'
 searches are independent, so they run in ``workers`` forked processes where that is
 possible (Linux, the main thread, not a daemonic batch worker); the frames are still read
 and segmented here, in order, so the result is the same either way.
@@ -53,8 +54,8 @@ from .recover import mean_iou, part_masks, silhouette_iou
 from .register import GROUP_INDEX, RegisterConfig, register
 from .wingflip import turn_about_span
 
-__all__ = ["SpanSearchConfig", "part_residual_px", "search_frame", "search_span_rotations",
-           "turned_about_span", "turned_in_plane", "two_view_axis"]
+__all__ = ["SpanSearchConfig", "judged_again", "part_residual_px", "search_frame",
+           "search_span_rotations", "turned_about_span", "turned_in_plane", "two_view_axis"]
 
 
 @dataclass(frozen=True)
@@ -185,10 +186,11 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
 
 def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
                           register_cfg: RegisterConfig, cfg: SpanSearchConfig,
-                          read_workers: int = 1, process: bool = True):
+                          read_workers: int = 1, process: bool = True, rules=None):
     """The finished track (track.TrackResult) with each fitted frame's wings searched again
     about their span (see the module); ``result.span_searched`` lists, per wing, the frames
-    it changed."""
+    it changed. With ``rules`` (quality.QualityConfig), the frames it changed are judged
+    again at their new pose (:func:`judged_again`)."""
     from .init import registration_model
     from .pipeline import segmented_frames
 
@@ -244,8 +246,55 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
         if not todo:
             break
     out = {s: sorted(set(v)) for s, v in out.items()}
-    return replace(result, state=state, span_searched=out)
+    result = replace(result, state=state, span_searched=out)
+    moved = sorted({k for v in out.values() for k in v})
+    if rules is None or not moved:
+        return result
+    return judged_again(rec, result, model, segmented(moved), register_cfg, rules)
 
+
+def judged_again(rec, result, model: FlyModel, frames, register_cfg: RegisterConfig, rules):
+    """The track with the fit measures and statuses of ``frames`` (``(k, targets)`` in frame
+    order, each a fitted frame of the track) made again at the track's pose there, as the
+    tracker judges its fits (quality.state_evidence, ``rules``): its evidence from the
+    images, residual, overlap and matched edges, its parts' statuses and its own. The
+    evidence from the motion (how fast the body and the wings turned from the frame
+    before) stays the pass's: a frame changed alone turns from its neighbours by what the
+    change moved it, not by how the fly moved."""
+    from .quality import PART_STATUS_COLUMNS, part_statuses, state_evidence
+
+    rows = {int(k): i for i, k in enumerate(result.frames)}
+    n, n_cam = result.n, len(rec.cameras)
+    evidence = {name: np.array(v, float) for name, v in result.evidence.items()}
+    residual = np.array(result.residual_px, float)
+    iou = np.array(result.iou, float)
+    ncorr = np.array(result.correspondences)
+    done = []
+    for k, targets in frames:
+        i = rows[int(k)]
+        ev, corr, masks, rpx = state_evidence(model, result.state[i], None, 1.0 / result.fps,
+                                              rec.cameras, targets, register_cfg)
+        for name, v in ev.items():
+            if name not in _MOTION_EVIDENCE:
+                evidence.setdefault(name, np.full(n, np.nan))[i] = v
+        residual[i] = rpx
+        iou[i] = silhouette_iou(masks, targets)
+        ncorr[i] = corr.per_camera(n_cam)
+        done.append(i)
+    flags = part_statuses({name: v[done] for name, v in evidence.items()}, ["fitted"] * len(done),
+                          rules)
+    parts = {c: list(result.part_status.get(c, result.status)) for c in PART_STATUS_COLUMNS}
+    status = list(result.status)
+    for j, i in enumerate(done):
+        for c in PART_STATUS_COLUMNS:
+            parts[c][i] = flags[c][j]
+        status[i] = flags["status"][j]
+    return replace(result, evidence=evidence, residual_px=residual, iou=iou,
+                   correspondences=ncorr, part_status=parts, status=status)
+
+
+#: evidence (quality.EVIDENCE) from the motion, which :func:`judged_again` leaves
+_MOTION_EVIDENCE = ("body_rate_deg_s", "left_wing_speed_deg_s", "right_wing_speed_deg_s")
 
 _WORK = None  # what every frame's search needs, for the processes forked to do it
 

@@ -751,7 +751,8 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
         result = search_span_rotations(rec, result, segs, filter_cfg=cfg.filter,
                                        register_cfg=cfg.register, cfg=cfg.span_search,
                                        read_workers=cfg.read_workers,
-                                       process=cfg.segment_process)
+                                       process=cfg.segment_process,
+                                       rules=tracking_rules(cfg.quality))
         if cfg.span_search.enabled:
             result.timing["span search"] = time.perf_counter() - t0
     result = with_cut_flagged(flip_result(result, cfg.flip), cfg.quality)
