@@ -129,11 +129,11 @@ def two_view_axis(model: FlyModel, x: np.ndarray, corr, side: str, cameras,
     ends = model.transform(x, side, np.array([[0.0, 0.0, 0.0], [0.0, WING_SIDES[side], 0.0]]))
     hinge, span = ends[0], ends[1] - ends[0]
     normal = np.cross(cameras[views[0]].center - hinge, cameras[views[1]].center - hinge)
-    size = np.linalg.norm(normal) * np.linalg.norm(span)
-    if not size > 0:
+    length, size = np.linalg.norm(span), np.linalg.norm(normal)
+    if not (length > 0 and size > 0):
         return None
-    normal = normal / np.linalg.norm(normal)
-    if abs(float(span @ normal)) / np.linalg.norm(span) > np.sin(np.deg2rad(cfg.plane_deg)):
+    normal = normal / size
+    if abs(float(span @ normal)) / length > np.sin(np.deg2rad(cfg.plane_deg)):
         return None
     return normal
 
@@ -253,6 +253,10 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
     return judged_again(rec, result, model, segmented(moved), register_cfg, rules)
 
 
+#: evidence (quality.EVIDENCE) from the motion, which :func:`judged_again` leaves
+_MOTION_EVIDENCE = ("body_rate_deg_s", "left_wing_speed_deg_s", "right_wing_speed_deg_s")
+
+
 def judged_again(rec, result, model: FlyModel, frames, register_cfg: RegisterConfig, rules):
     """The track with the fit measures and statuses of ``frames`` (``(k, targets)`` in frame
     order, each a fitted frame of the track) made again at the track's pose there, as the
@@ -292,9 +296,6 @@ def judged_again(rec, result, model: FlyModel, frames, register_cfg: RegisterCon
     return replace(result, evidence=evidence, residual_px=residual, iou=iou,
                    correspondences=ncorr, part_status=parts, status=status)
 
-
-#: evidence (quality.EVIDENCE) from the motion, which :func:`judged_again` leaves
-_MOTION_EVIDENCE = ("body_rate_deg_s", "left_wing_speed_deg_s", "right_wing_speed_deg_s")
 
 _WORK = None  # what every frame's search needs, for the processes forked to do it
 
