@@ -287,8 +287,6 @@ def test_track_measures_the_body_about_the_clicked_axis_unless_asked(small_recor
                                                                      capsys):
     """By default the body frame is turned to the clicks' head-tail line (track.h5's shape
     says by how much); --model-axis keeps the model's own axis."""
-
-
     turns = {}
     for flag in ([], ["--model-axis"]):
         attrs = _tracked_attrs(small_recording, tmp_path / ("model" if flag else "clicked"),
@@ -303,9 +301,8 @@ def test_track_searches_the_wings_about_their_span_unless_asked(small_recording,
                                                                 capsys, monkeypatch):
     """By default each badly fitting wing's rotation about its span is searched again once
     the track is done (track.h5 lists the frames it changed); --no-span-search skips it."""
-
-
     import flytrack.track as T
+    from flytrack.cli import SPAN_SEARCH_SAID
 
     seen = []
     real = T.search_span_rotations
@@ -319,7 +316,7 @@ def test_track_searches_the_wings_about_their_span_unless_asked(small_recording,
         attrs = _tracked_attrs(small_recording, tmp_path / ("off" if flag else "on"),
                                ["--frames", "0:5", "--one-way", *flag], capsys)
         said, changed = attrs["options"]["span_search"], attrs["span_searched"]
-        assert said == ("off" if flag else "wings that fit worse than the median")
+        assert said == ("off" if flag else SPAN_SEARCH_SAID)
         assert set(changed) == {"left_wing", "right_wing"}
         assert all(0 <= k < 5 for v in changed.values() for k in v)
         if flag:

@@ -236,6 +236,11 @@ def _load_prior(prior_files, no_prior):
     return default_database()
 
 
+#: what track.h5's options say of the search about the span when it is on
+SPAN_SEARCH_SAID = ("wings that fit worse than the median or that two views see along "
+                    "their plane, searched until none changes")
+
+
 def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, *,
                auto_init=False, fit_shape=False, keyframes=None, progress=None,
                keep_turned_over=False, fixed_wings=False, one_way=False, model_axis=False,
@@ -302,7 +307,7 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
                "wing_rotation": "as fitted" if keep_turned_over else "leading edge leads",
                "wing_outline": "the model's" if fixed_wings else "chord profile fitted",
                "wings": "forward only" if one_way else "better of forward and backward",
-               "span_search": "off" if no_span_search else "wings that fit worse than the median",
+               "span_search": "off" if no_span_search else SPAN_SEARCH_SAID,
                "body_axis": ("the model's" if not result.shape.axis_pitch_deg else
                              "the clicked head-tail line (the model's outline turned "
                              f"{result.shape.axis_pitch_deg:+.1f} deg about the body y axis)")}

@@ -54,8 +54,9 @@ from .recover import mean_iou, part_masks, silhouette_iou
 from .register import GROUP_INDEX, RegisterConfig, register
 from .wingflip import turn_about_span
 
-__all__ = ["SpanSearchConfig", "judged_again", "part_residual_px", "search_frame",
-           "search_span_rotations", "turned_about_span", "turned_in_plane", "two_view_axis"]
+__all__ = ["SpanSearchConfig", "frame_measures", "judged_again", "part_residual_px",
+           "search_frame", "search_span_rotations", "turned_about_span", "turned_in_plane",
+           "two_view_axis"]
 
 
 @dataclass(frozen=True)
@@ -190,7 +191,7 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
     """The finished track (track.TrackResult) with each fitted frame's wings searched again
     about their span (see the module); ``result.span_searched`` lists, per wing, the frames
     it changed. With ``rules`` (quality.QualityConfig), the frames it changed are judged
-    again at their new pose (:func:`judged_again`)."""
+    again at their new pose (:func:`judged_again`), measured where they were fitted."""
     from .init import registration_model
     from .pipeline import segmented_frames
 
@@ -229,17 +230,17 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
         if r > worse or (k, side) in planar:
             todo.setdefault(k, []).append(side)
     state = result.state.copy()
-    work = (model, rec.cameras, P, filter_cfg, register_cfg, cfg)
-    jobs = ((int(k), state[rows[int(k)]], targets,
-             [s for s in WING_SIDES if s in todo[int(k)]]) for k, targets in segmented(todo))
-    for done in range(max(1, cfg.rounds)):
-        if done:  # again, the wings the last round changed, from where it put them
-            jobs = ((k, state[rows[k]], targets, todo[k]) for k, targets in segmented(todo))
+    work = (model, rec.cameras, P, filter_cfg, register_cfg, cfg, rules is not None)
+    measured = {}  # frame -> its measures at the pose the search left (frame_measures)
+    for _ in range(max(1, cfg.rounds)):  # each round the wings the last one changed, again
+        jobs = ((k, state[rows[k]], targets, todo[k]) for k, targets in segmented(todo))
         again = {}
-        for k, x, changed in _searched(work, jobs, cfg.workers if len(todo) > 1 else 1):
+        for k, x, changed, measures in _searched(work, jobs,
+                                                 cfg.workers if len(todo) > 1 else 1):
             state[rows[k]] = x
             if changed:
                 again[k] = changed
+                measured[k] = measures
             for s in changed:
                 out[s].append(k)
         todo = again
@@ -247,44 +248,45 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
             break
     out = {s: sorted(set(v)) for s, v in out.items()}
     result = replace(result, state=state, span_searched=out)
-    moved = sorted({k for v in out.values() for k in v})
-    if rules is None or not moved:
-        return result
-    return judged_again(rec, result, model, segmented(moved), register_cfg, rules)
+    return result if rules is None or not measured else judged_again(result, measured, rules)
 
 
 #: evidence (quality.EVIDENCE) from the motion, which :func:`judged_again` leaves
 _MOTION_EVIDENCE = ("body_rate_deg_s", "left_wing_speed_deg_s", "right_wing_speed_deg_s")
 
 
-def judged_again(rec, result, model: FlyModel, frames, register_cfg: RegisterConfig, rules):
-    """The track with the fit measures and statuses of ``frames`` (``(k, targets)`` in frame
-    order, each a fitted frame of the track) made again at the track's pose there, as the
-    tracker judges its fits (quality.state_evidence, ``rules``): its evidence from the
-    images, residual, overlap and matched edges, its parts' statuses and its own. The
-    evidence from the motion (how fast the body and the wings turned from the frame
-    before) stays the pass's: a frame changed alone turns from its neighbours by what the
-    change moved it, not by how the fly moved."""
-    from .quality import PART_STATUS_COLUMNS, part_statuses, state_evidence
+def frame_measures(model: FlyModel, x: np.ndarray, cameras, targets,
+                   register_cfg: RegisterConfig) -> tuple:
+    """What the tracker measures of a fitted frame at state x, but for the motion: its
+    evidence from the images (quality.state_evidence, without ``_MOTION_EVIDENCE``), mean
+    edge residual (px), per-view overlap and matched edges per camera."""
+    from .quality import state_evidence
+
+    ev, corr, masks, rpx = state_evidence(model, x, None, 1.0, cameras, targets, register_cfg)
+    ev = {name: v for name, v in ev.items() if name not in _MOTION_EVIDENCE}
+    return ev, rpx, silhouette_iou(masks, targets), corr.per_camera(len(cameras))
+
+
+def judged_again(result, measured: dict, rules):
+    """The track with the frames of ``measured`` (frame -> :func:`frame_measures` at the
+    track's pose there, each a fitted frame) judged again, as the tracker judges its fits
+    (quality.part_statuses, ``rules``): their evidence from the images, residual, overlap
+    and matched edges, their parts' statuses and their own. The evidence from the motion
+    (how fast the body and the wings turned from the frame before) stays the pass's: a
+    frame changed alone turns from its neighbours by what the change moved it, not by how
+    the fly moved."""
+    from .quality import PART_STATUS_COLUMNS, part_statuses
 
     rows = {int(k): i for i, k in enumerate(result.frames)}
-    n, n_cam = result.n, len(rec.cameras)
     evidence = {name: np.array(v, float) for name, v in result.evidence.items()}
     residual = np.array(result.residual_px, float)
     iou = np.array(result.iou, float)
     ncorr = np.array(result.correspondences)
-    done = []
-    for k, targets in frames:
-        i = rows[int(k)]
-        ev, corr, masks, rpx = state_evidence(model, result.state[i], None, 1.0 / result.fps,
-                                              rec.cameras, targets, register_cfg)
+    done = [rows[int(k)] for k in sorted(measured)]
+    for i, k in zip(done, sorted(measured), strict=True):
+        ev, residual[i], iou[i], ncorr[i] = measured[k]
         for name, v in ev.items():
-            if name not in _MOTION_EVIDENCE:
-                evidence.setdefault(name, np.full(n, np.nan))[i] = v
-        residual[i] = rpx
-        iou[i] = silhouette_iou(masks, targets)
-        ncorr[i] = corr.per_camera(n_cam)
-        done.append(i)
+            evidence.setdefault(name, np.full(result.n, np.nan))[i] = v
     flags = part_statuses({name: v[done] for name, v in evidence.items()}, ["fitted"] * len(done),
                           rules)
     parts = {c: list(result.part_status.get(c, result.status)) for c in PART_STATUS_COLUMNS}
@@ -301,8 +303,10 @@ _WORK = None  # what every frame's search needs, for the processes forked to do 
 
 
 def _search_job(job):
-    """One frame's search (:func:`search_frame`): (frame, state, wings changed)."""
-    model, cameras, P, filter_cfg, register_cfg, cfg = _WORK
+    """One frame's search (:func:`search_frame`): (frame, state, wings changed, and where
+    it changed a wing and the track is to be judged again, the frame's measures at the new
+    state (:func:`frame_measures`), else None)."""
+    model, cameras, P, filter_cfg, register_cfg, cfg, judge = _WORK
     k, x, targets, sides = job
 
     def correspond(z):
@@ -313,7 +317,9 @@ def _search_job(job):
 
     x, changed = search_frame(model, x, correspond, P, filter_cfg, cfg, sides, cameras,
                               overlap)
-    return k, x, changed
+    measures = (frame_measures(model, x, cameras, targets, register_cfg)
+                if changed and judge else None)
+    return k, x, changed, measures
 
 
 def _can_fork() -> bool:
