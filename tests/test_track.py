@@ -18,7 +18,7 @@ from flytrack.filter import FilterConfig, update
 from flytrack.init import registration_model, triangulate_init_points
 from flytrack.io import load_recording
 from flytrack.kinematics import body_quaternion, wing_angles, wing_quaternion
-from flytrack.model import FlyModel, FlyShape, make_state
+from flytrack.model import FlyModel, FlyShape, body_turn_deg, make_state, wing_turn_deg
 from flytrack.prior import MotionDatabase, constant_velocity, default_database, read_pose_csv
 from flytrack.register import frame_targets, register, residuals
 from flytrack.span_search import SpanSearchConfig
@@ -163,8 +163,6 @@ def test_motion_prior_is_velocity_invariant():
 
 
 def test_a_database_played_backwards_predicts_motion_run_backwards():
-    from flytrack.model import wing_turn_deg
-
     seq = make_trajectory("voluntary", 0.06, np.random.default_rng(5)).poses(
         np.arange(300) / 6000.0)
     db = MotionDatabase([seq], scales=[1.0], m=4)
@@ -357,6 +355,37 @@ def test_a_lost_wing_is_detected_and_found_again(clean_recording):
     good = update(model, x_true, P, correspond, replace(cfg.filter, iterations=2))
     assert _recover_wings(model, good, x_true, P, rec.cameras, targets, correspond, None,
                           cfg)[1] == []
+
+
+def test_a_lost_wing_is_found_again_against_a_confident_prediction(clean_recording):
+    """Tracking, the prediction is confident (a small covariance): a wing it lost 90 deg
+    away is fitted from where the search found it, not pulled back towards the prediction
+    (16 deg off when it was held to it), and the body with it (3-7 deg off then, 0.7-1.7
+    now)."""
+    from flytrack.track import _recover_wings
+
+    cfg = TrackConfig()
+    P = np.diag(np.r_[np.full(3, 0.005), np.full(4, 0.005), np.full(8, 0.01)] ** 2)
+    for k, side, sl in ((3, "left_wing", slice(7, 11)), (8, "right_wing", slice(11, 15))):
+        rec, model, targets, x_true = _at_frame(clean_recording, k)
+
+        def correspond(x, targets=targets, model=model, rec=rec):
+            return register(model, x, rec.cameras, targets, cfg.register)
+
+        a = wing_angles(x_true[sl], side)
+        x_bad = x_true.copy()
+        x_bad[sl] = wing_quaternion(a[0] + np.deg2rad(90) * (1 if a[0] < 0 else -1), a[1],
+                                    a[2], side)
+        upd = update(model, x_bad, P, correspond, replace(cfg.filter, iterations=3))
+        found, lost, _ = _recover_wings(model, upd, x_bad, P, rec.cameras, targets,
+                                        correspond, None, cfg)
+        assert lost == [side]
+        assert np.rad2deg(abs(wing_angles(found.x[sl], side)[0] - a[0])) < 5.0
+        assert body_turn_deg(found.x, x_true) < 2.5
+        # and the other wing, where it was, stays there
+        other = found.x.copy()
+        other[sl] = x_true[sl]
+        assert wing_turn_deg(other, x_true) < 4.0
 
 
 @given(st.floats(10, 60), st.floats(-40, 40), st.floats(-20, 20))

@@ -24,7 +24,7 @@ from .errors import RecordingError
 from .filter import FilterConfig, process_noise, update
 from .init import pose_from_landmarks, registration_model, triangulate_init_points
 from .io import Recording
-from .kinematics import finite_runs
+from .kinematics import finite_runs, wing_angles, wing_quaternion
 from .model import WING_SIDES, WING_SLICES, FlyModel, FlyShape, body_turn_deg, wing_turn_deg
 from .pipeline import segmented_frames
 from .prior import MotionDatabase, constant_velocity
@@ -383,63 +383,106 @@ def unusable_views(model: FlyModel, x: np.ndarray, cameras, targets) -> list[tup
     return out
 
 
+def _bounded_turn(prev: np.ndarray, x: np.ndarray, limit_deg: float) -> np.ndarray:
+    """State x with its body's turn from state ``prev`` bounded to ``limit_deg`` (the
+    rest of the turn left out, along the shortest path)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    turn = body_turn_deg(prev, x)
+    if turn <= limit_deg:
+        return x
+    out = x.copy()
+    pair = Rotation.from_quat(np.stack([prev[3:7], x[3:7]]))
+    out[3:7] = Slerp([0.0, 1.0], pair)(limit_deg / turn).as_quat()
+    return out
+
+
 def _limit_body_rate(model, upd, x_pred, P_pred, prev: np.ndarray, dt: float, correspond,
                      refine, fcfg, max_rate_deg_s: float):
     """The update, or, when its body turned faster than a fly can from the previous frame,
     a fit whose wings do not move the body, from a prediction whose body turn is bounded;
     the body's turn then bounded in the result too. Returns it and whether it was slowed."""
-    from scipy.spatial.transform import Rotation, Slerp
-
     limit = max_rate_deg_s * dt
     if body_turn_deg(prev, upd.x) <= limit:
         return upd, False
-
-    def bounded(x):
-        turn = body_turn_deg(prev, x)
-        if turn <= limit:
-            return x
-        out = x.copy()
-        pair = Rotation.from_quat(np.stack([prev[3:7], x[3:7]]))
-        out[3:7] = Slerp([0.0, 1.0], pair)(limit / turn).as_quat()
-        return out
-
-    cand = update(model, bounded(x_pred), P_pred, correspond,
+    cand = update(model, _bounded_turn(prev, x_pred, limit), P_pred, correspond,
                   replace(fcfg, wings_inform_body=False), refine)
-    cand.x = bounded(cand.x)
+    cand.x = _bounded_turn(prev, cand.x, limit)
     return cand, True
+
+
+def _freed_wing(P: np.ndarray, side: str, cfg: TrackConfig) -> np.ndarray:
+    """Covariance P with wing ``side`` as uncertain as at the first frame and
+    uncorrelated with the rest: a wing found again is fitted from where it was found, not
+    held to the prediction that lost it."""
+    out = P.copy()
+    sl = WING_SLICES[side]
+    out[sl, :] = 0.0
+    out[:, sl] = 0.0
+    out[sl, sl] = _initial_covariance(cfg)[sl, sl]
+    return out
 
 
 def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine, cfg):
     """The update with each lost wing searched for again (recover.py), which wings were
-    lost, and the part masks of the returned state when they were made (else None)."""
+    lost, and the part masks of the returned state when they were made (else None).
+
+    Where the whole fly is in every view (no part cut by an image's border), each of a lost
+    wing's best hypotheses is fitted with the hypothesis as the wing's prediction and the
+    first frame's uncertainty (:func:`_freed_wing`): held to the prediction that lost it, a
+    fit from a hypothesis 60-90 deg away is pulled back there. Its fit is taken where its
+    silhouettes lie on the foreground clearly better and its edges fit no worse, an edge it
+    matches that the tracker's fit did not counting as well as one a fit missed
+    (``_rival_costs``: a wing fitted to nothing keeps few edges, and fits them well).
+    Where part of the fly is cut by a border, a wing is partly out of sight, its low
+    precision is no sign of loss, and a freed fit chases the part in view: there the
+    hypotheses are fitted held to the prediction and compared by their mean residual
+    alone. The fits do not let the wings move the body (a lost wing's edges are another
+    object's)."""
     rc = cfg.recover
     masks = part_masks(model, upd.x, cams, targets)
     check = check_wings(masks, targets)
     lost = [s for s, p in check.precision.items() if np.isfinite(p) and p < rc.min_precision]
     if not lost:
         return upd, [], masks
+    whole = not any(views_cut(model, upd.x, cams, cfg.register.border_px).values())
     # a lost wing's edges are another object's: fit again without letting them move the body
     alone = replace(cfg.filter, wings_inform_body=False)
     upd = update(model, x_pred, P_pred, correspond, alone, refine)
-    start = upd.x.copy()
+    start, prior, P = upd.x.copy(), x_pred.copy(), P_pred
     short = replace(alone, iterations=rc.refine_iterations, full_every=1)
     for side in lost:
         check = check_wings(part_masks(model, start, cams, targets), targets)
         hyp = wing_hypotheses(start, side, rc)
         score = score_hypotheses(model, hyp, side, cams, targets, check)
+        freed = _freed_wing(P, side, cfg) if whole else P
+        if whole:
+            # the search finds where the wing is; its rotation about the span, which the
+            # silhouettes settle least, stays the prediction's (a freed fit keeps the
+            # hypothesis's grid value, and the track a wing turned over)
+            sl = WING_SLICES[side]
+            a = wing_angles(hyp[:, sl], side)
+            a[:, 2] = wing_angles(x_pred[sl], side)[2]
+            hyp[:, sl] = wing_quaternion(a[:, 0], a[:, 1], a[:, 2], side)
         best = None
         for i in np.argsort(-score)[: rc.refine_best]:
-            cand = update(model, x_pred, P_pred, correspond, short, refine, x_start=hyp[i])
+            cand = (update(model, hyp[i], freed, correspond, short, refine) if whole else
+                    update(model, prior, P, correspond, short, refine, x_start=hyp[i]))
             if best is None or _fit_cost(cand) < _fit_cost(best):
                 best = cand
         c_new = check_wings(part_masks(model, best.x, cams, targets), targets).precision[side]
+        costs = (_rival_costs([upd, best], cfg.register.search_px) if whole
+                 else [_fit_cost(upd), _fit_cost(best)])
         # a clear gain of overlap, and edges that fit no worse: else the tracker's fit stays
         if (c_new >= check.precision[side] + rc.min_gain
-                and _fit_cost(best) <= rc.max_cost_ratio * _fit_cost(upd)):
+                and costs[1] <= rc.max_cost_ratio * costs[0]):
             start = best.x.copy()
+            if whole:
+                prior[WING_SLICES[side]] = best.x[WING_SLICES[side]]
+                P = freed
     if np.array_equal(start, upd.x):
         return upd, lost, None
-    return update(model, x_pred, P_pred, correspond, alone, refine, x_start=start), lost, None
+    return update(model, prior, P, correspond, alone, refine, x_start=start), lost, None
 
 
 def _auto_start(rec: Recording, frames: range, shape: FlyShape | None, cfg: TrackConfig,
@@ -649,8 +692,15 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
             masks = None  # the final state's part masks, once rendered
             if not first and cfg.recover.enabled and len(upd.corr):
-                upd, _, masks = _recover_wings(model, upd, x_pred, P_pred, cams, targets,
-                                               correspond, refine, cfg)
+                upd, searched, masks = _recover_wings(model, upd, x_pred, P_pred, cams,
+                                                      targets, correspond, refine, cfg)
+                if (searched and cfg.max_body_rate_deg_s is not None
+                        and body_turn_deg(states[-1], upd.x) > cfg.max_body_rate_deg_s * dt):
+                    # where a wing was searched for, the body's turn bounded and the wings
+                    # kept where the search put them: fitted again from the prediction, as
+                    # below, a wing found again is lost again
+                    upd.x = _bounded_turn(states[-1], upd.x, cfg.max_body_rate_deg_s * dt)
+                    masks = None
             t3 = time.perf_counter()
             timing["register+update"] += t3 - t2
             nc = upd.corr.per_camera(n_cam)
