@@ -357,17 +357,19 @@ def test_a_lost_wing_is_detected_and_found_again(clean_recording):
                           cfg)[1] == []
 
 
-def test_a_lost_wing_is_found_again_against_a_confident_prediction(clean_recording):
-    """Tracking, the prediction is confident (a small covariance): a wing it lost 90 deg
-    away is fitted from where the search found it, not pulled back towards the prediction
-    (16 deg off when it was held to it), and the body with it (3-7 deg off then, 0.7-1.7
-    now)."""
+def test_a_lost_wing_in_two_views_is_found_again_against_a_confident_prediction(
+        clean_recording):
+    """Seen by two views, tracking, the prediction confident (a small covariance): a wing
+    it lost 90 deg away is fitted from where the search found it, not pulled back towards
+    the prediction by the few edges two views give (17 deg off when it was held to it),
+    and the rest of the pose is left where it was."""
     from flytrack.track import _recover_wings
 
     cfg = TrackConfig()
     P = np.diag(np.r_[np.full(3, 0.005), np.full(4, 0.005), np.full(8, 0.01)] ** 2)
     for k, side, sl in ((3, "left_wing", slice(7, 11)), (8, "right_wing", slice(11, 15))):
         rec, model, targets, x_true = _at_frame(clean_recording, k)
+        targets = [targets[0], targets[1], None]  # the third camera sees nothing
 
         def correspond(x, targets=targets, model=model, rec=rec):
             return register(model, x, rec.cameras, targets, cfg.register)

@@ -24,7 +24,7 @@ from .errors import RecordingError
 from .filter import FilterConfig, process_noise, update
 from .init import pose_from_landmarks, registration_model, triangulate_init_points
 from .io import Recording
-from .kinematics import finite_runs, wing_angles, wing_quaternion
+from .kinematics import finite_runs
 from .model import WING_SIDES, WING_SLICES, FlyModel, FlyShape, body_turn_deg, wing_turn_deg
 from .pipeline import segmented_frames
 from .prior import MotionDatabase, constant_velocity
@@ -427,25 +427,27 @@ def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine
     """The update with each lost wing searched for again (recover.py), which wings were
     lost, and the part masks of the returned state when they were made (else None).
 
-    Where the whole fly is in every view (no part cut by an image's border), each of a lost
-    wing's best hypotheses is fitted with the hypothesis as the wing's prediction and the
-    first frame's uncertainty (:func:`_freed_wing`): held to the prediction that lost it, a
-    fit from a hypothesis 60-90 deg away is pulled back there. Its fit is taken where its
-    silhouettes lie on the foreground clearly better and its edges fit no worse, an edge it
-    matches that the tracker's fit did not counting as well as one a fit missed
-    (``_rival_costs``: a wing fitted to nothing keeps few edges, and fits them well).
-    Where part of the fly is cut by a border, a wing is partly out of sight, its low
-    precision is no sign of loss, and a freed fit chases the part in view: there the
-    hypotheses are fitted held to the prediction and compared by their mean residual
-    alone. The fits do not let the wings move the body (a lost wing's edges are another
-    object's)."""
+    In a frame only two views see, with the whole fly in both (no part cut by an image's
+    border), each of a lost wing's best hypotheses is fitted with the hypothesis as the
+    wing's prediction and the first frame's uncertainty (:func:`_freed_wing`): held to the
+    prediction that lost it, a fit from a hypothesis 60-90 deg away is pulled back there by
+    the few edges two views give. Its fit is then compared counting an edge it matches that
+    the tracker's fit did not as well as one a fit missed (``_rival_costs``: a wing fitted
+    to nothing keeps few edges, and fits them well). Elsewhere (more views, or a part cut
+    by a border, where a wing partly out of sight has a low precision without being lost)
+    the hypotheses are fitted held to the prediction and compared by their mean residual
+    (README, "A lost wing found again in two views"). Either way the fits do not let the
+    wings move the body (a lost wing's edges are another object's), and a fit is taken
+    where its silhouettes lie on the foreground clearly better and its edges fit no
+    worse."""
     rc = cfg.recover
     masks = part_masks(model, upd.x, cams, targets)
     check = check_wings(masks, targets)
     lost = [s for s, p in check.precision.items() if np.isfinite(p) and p < rc.min_precision]
     if not lost:
         return upd, [], masks
-    whole = not any(views_cut(model, upd.x, cams, cfg.register.border_px).values())
+    freed = (sum(t is not None for t in targets) == 2
+             and not any(views_cut(model, upd.x, cams, cfg.register.border_px).values()))
     # a lost wing's edges are another object's: fit again without letting them move the body
     alone = replace(cfg.filter, wings_inform_body=False)
     upd = update(model, x_pred, P_pred, correspond, alone, refine)
@@ -455,31 +457,23 @@ def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine
         check = check_wings(part_masks(model, start, cams, targets), targets)
         hyp = wing_hypotheses(start, side, rc)
         score = score_hypotheses(model, hyp, side, cams, targets, check)
-        freed = _freed_wing(P, side, cfg) if whole else P
-        if whole:
-            # the search finds where the wing is; its rotation about the span, which the
-            # silhouettes settle least, stays the prediction's (a freed fit keeps the
-            # hypothesis's grid value, and the track a wing turned over)
-            sl = WING_SLICES[side]
-            a = wing_angles(hyp[:, sl], side)
-            a[:, 2] = wing_angles(x_pred[sl], side)[2]
-            hyp[:, sl] = wing_quaternion(a[:, 0], a[:, 1], a[:, 2], side)
+        P_side = _freed_wing(P, side, cfg) if freed else P
         best = None
         for i in np.argsort(-score)[: rc.refine_best]:
-            cand = (update(model, hyp[i], freed, correspond, short, refine) if whole else
+            cand = (update(model, hyp[i], P_side, correspond, short, refine) if freed else
                     update(model, prior, P, correspond, short, refine, x_start=hyp[i]))
             if best is None or _fit_cost(cand) < _fit_cost(best):
                 best = cand
         c_new = check_wings(part_masks(model, best.x, cams, targets), targets).precision[side]
-        costs = (_rival_costs([upd, best], cfg.register.search_px) if whole
+        costs = (_rival_costs([upd, best], cfg.register.search_px) if freed
                  else [_fit_cost(upd), _fit_cost(best)])
         # a clear gain of overlap, and edges that fit no worse: else the tracker's fit stays
         if (c_new >= check.precision[side] + rc.min_gain
                 and costs[1] <= rc.max_cost_ratio * costs[0]):
             start = best.x.copy()
-            if whole:
+            if freed:
                 prior[WING_SLICES[side]] = best.x[WING_SLICES[side]]
-                P = freed
+                P = P_side
     if np.array_equal(start, upd.x):
         return upd, lost, None
     return update(model, prior, P, correspond, alone, refine, x_start=start), lost, None
@@ -691,14 +685,15 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             else:
                 upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
             masks = None  # the final state's part masks, once rendered
+            two_views = sum(t is not None for t in targets) == 2
             if not first and cfg.recover.enabled and len(upd.corr):
-                upd, searched, masks = _recover_wings(model, upd, x_pred, P_pred, cams,
-                                                      targets, correspond, refine, cfg)
-                if (searched and cfg.max_body_rate_deg_s is not None
+                upd, _, masks = _recover_wings(model, upd, x_pred, P_pred, cams, targets,
+                                               correspond, refine, cfg)
+                if (two_views and cfg.max_body_rate_deg_s is not None
                         and body_turn_deg(states[-1], upd.x) > cfg.max_body_rate_deg_s * dt):
-                    # where a wing was searched for, the body's turn bounded and the wings
-                    # kept where the search put them: fitted again from the prediction, as
-                    # below, a wing found again is lost again
+                    # in two views the body's turn is bounded and the wings kept where the
+                    # fit (or the search for a lost wing) put them: fitted again from the
+                    # prediction, as below, a wing found again is lost again
                     upd.x = _bounded_turn(states[-1], upd.x, cfg.max_body_rate_deg_s * dt)
                     masks = None
             t3 = time.perf_counter()
