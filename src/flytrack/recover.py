@@ -14,10 +14,10 @@ A wing whose precision falls below ``min_precision`` is searched for: hypotheses
 stroke position and rotation about the span (deviation at the stroke plane) are scored by
 their silhouette overlap with the uncovered appendage pixels, all views at once, and the
 best few are refined by short filter updates; the best fit replaces the tracker's when its
-precision is clearly higher and its edge residual no worse (a margin each). Where the
-whole fly is in view, a hypothesis is refined as the wing's prediction, with the first
-frame's uncertainty, and its residual counts the edges it matches that the tracker's fit
-missed (track._recover_wings).
+precision is clearly higher and its edge residual no worse (a margin each). In a frame
+only two views see, the whole fly in both, a hypothesis is refined as the wing's
+prediction, with the first frame's uncertainty, and its residual counts the edges it
+matches that the tracker's fit missed (track._recover_wings).
 """
 
 from __future__ import annotations

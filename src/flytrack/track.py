@@ -661,6 +661,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             fcfg = cfg.filter if not (first or after_key) else replace(
                 cfg.filter, iterations=cfg.init_iterations, full_every=1)
             cv = constant_velocity(since[-2], since[-1]) if prior_used else None
+            n_views = sum(t is not None for t in targets)  # the views that see the fly
             starts = [x_pred]
             if cv is not None and wing_turn_deg(cv, x_pred) > cfg.hypothesis_deg:
                 starts.append(cv)  # the database and constant velocity disagree
@@ -676,8 +677,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 # show in one fit's residual)
                 short = replace(fcfg, iterations=cfg.hypothesis_iterations)
                 fits = [update(model, x0, P_pred, correspond, short, refine) for x0 in starts]
-                best = _chosen_start(_rival_costs(fits, cfg.register.search_px),
-                                     sum(t is not None for t in targets),
+                best = _chosen_start(_rival_costs(fits, cfg.register.search_px), n_views,
                                      cfg.two_view_rival_margin)
                 rest = replace(fcfg, iterations=max(fcfg.iterations - short.iterations, 1))
                 upd = update(model, starts[best], P_pred, correspond, rest, refine,
@@ -685,11 +685,10 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             else:
                 upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
             masks = None  # the final state's part masks, once rendered
-            two_views = sum(t is not None for t in targets) == 2
             if not first and cfg.recover.enabled and len(upd.corr):
                 upd, _, masks = _recover_wings(model, upd, x_pred, P_pred, cams, targets,
                                                correspond, refine, cfg)
-                if (two_views and cfg.max_body_rate_deg_s is not None
+                if (n_views == 2 and cfg.max_body_rate_deg_s is not None
                         and body_turn_deg(states[-1], upd.x) > cfg.max_body_rate_deg_s * dt):
                     # in two views the body's turn is bounded and the wings kept where the
                     # fit (or the search for a lost wing) put them: fitted again from the
