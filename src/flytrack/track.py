@@ -357,12 +357,12 @@ def _rival_costs(fits, miss_px: float) -> np.ndarray:
     most edges any of them matched, an edge it did not match counting ``miss_px`` (a fit
     that lost its edges has a small mean residual over the few it kept)."""
     n = np.array([len(f.corr) for f in fits], float)
-    r = np.array([f.residual_px if len(f.corr) and np.isfinite(f.residual_px) else np.inf
-                  for f in fits])
+    ok = np.array([len(f.corr) > 0 and np.isfinite(f.residual_px) for f in fits])
+    r = np.array([f.residual_px if k else 0.0 for f, k in zip(fits, ok, strict=True)])
     top = n.max()
     if not top > 0:
         return np.full(len(fits), np.inf)
-    return np.where(n > 0, (r * n + (top - n) * miss_px) / top, np.inf)
+    return np.where(ok, (r * n + (top - n) * miss_px) / top, np.inf)
 
 
 def unusable_views(model: FlyModel, x: np.ndarray, cameras, targets) -> list[tuple[int, str]]:
