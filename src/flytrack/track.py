@@ -398,19 +398,13 @@ def _bounded_turn(prev: np.ndarray, x: np.ndarray, limit_deg: float) -> np.ndarr
 
 
 def _limit_body_rate(model, upd, x_pred, P_pred, prev: np.ndarray, dt: float, correspond,
-                     refine, fcfg, max_rate_deg_s: float, keep_wings: bool = False):
+                     refine, fcfg, max_rate_deg_s: float):
     """The update, or, when its body turned faster than a fly can from the previous frame,
     a fit whose wings do not move the body, from a prediction whose body turn is bounded;
-    the body's turn then bounded in the result too. With ``keep_wings`` (two views, after
-    the search for lost wings), only the body's turn is bounded and the wings are kept
-    where the fit put them: fitted again from the prediction, a wing the search found
-    again is lost again. Returns it and whether it was slowed."""
+    the body's turn then bounded in the result too. Returns it and whether it was slowed."""
     limit = max_rate_deg_s * dt
     if body_turn_deg(prev, upd.x) <= limit:
         return upd, False
-    if keep_wings:
-        upd.x = _bounded_turn(prev, upd.x, limit)
-        return upd, True
     cand = update(model, _bounded_turn(prev, x_pred, limit), P_pred, correspond,
                   replace(fcfg, wings_inform_body=False), refine)
     cand.x = _bounded_turn(prev, cand.x, limit)
@@ -694,6 +688,13 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             if not first and cfg.recover.enabled and len(upd.corr):
                 upd, _, masks = _recover_wings(model, upd, x_pred, P_pred, cams, targets,
                                                correspond, refine, cfg)
+                if (n_views == 2 and cfg.max_body_rate_deg_s is not None
+                        and body_turn_deg(states[-1], upd.x) > cfg.max_body_rate_deg_s * dt):
+                    # in two views the body's turn is bounded and the wings kept where the
+                    # fit (or the search for a lost wing) put them: fitted again from the
+                    # prediction, as below, a wing found again is lost again
+                    upd.x = _bounded_turn(states[-1], upd.x, cfg.max_body_rate_deg_s * dt)
+                    masks = None
             t3 = time.perf_counter()
             timing["register+update"] += t3 - t2
             nc = upd.corr.per_camera(n_cam)
@@ -706,9 +707,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 ev = dict.fromkeys(EVIDENCE, np.nan)
             else:
                 if not first and cfg.max_body_rate_deg_s is not None:
-                    upd, slowed = _limit_body_rate(
-                        model, upd, x_pred, P_pred, states[-1], dt, correspond, refine, fcfg,
-                        cfg.max_body_rate_deg_s, keep_wings=n_views == 2 and cfg.recover.enabled)
+                    upd, slowed = _limit_body_rate(model, upd, x_pred, P_pred, states[-1], dt,
+                                                   correspond, refine, fcfg,
+                                                   cfg.max_body_rate_deg_s)
                     if slowed:
                         masks = None
                 x, P = upd.x, upd.P
