@@ -498,6 +498,25 @@ def test_a_fit_that_turns_the_body_faster_than_a_fly_is_bounded(clean_recording)
     assert not slowed and same is out
 
 
+@given(st.integers(0, 2**32 - 1), st.floats(0.5, 20.0))
+def test_a_bounded_turn_is_within_its_bound_and_goes_as_far_as_it_allows(seed, limit):
+    """Bounded exactly to its limit, a turn came out a rounding error over it in about half
+    of such cases, and a second bound of the same limit then fitted the frame again."""
+    from flytrack.model import body_turn_deg
+    from flytrack.track import _bounded_turn
+
+    rng = np.random.default_rng(seed)
+    prev, x = rng.normal(size=(2, 15))
+    for s in (slice(3, 7), slice(7, 11), slice(11, 15)):
+        prev[s] /= np.linalg.norm(prev[s])
+        x[s] /= np.linalg.norm(x[s])
+    turn = body_turn_deg(prev, x)
+    out = _bounded_turn(prev, x, limit)
+    assert body_turn_deg(prev, out) <= limit
+    assert body_turn_deg(prev, out) >= min(turn, limit) - 1e-6
+    assert np.array_equal(out[:3], x[:3]) and np.array_equal(out[7:], x[7:])
+
+
 def test_a_start_the_masks_do_not_give_is_sought_later_and_tracked_back(tmp_path_factory,
                                                                          monkeypatch):
     """Where the first frame's pose cannot be found from the masks (wings folded at a

@@ -383,9 +383,15 @@ def unusable_views(model: FlyModel, x: np.ndarray, cameras, targets) -> list[tup
     return out
 
 
+#: how far inside its bound a bounded turn is put (a fraction of the bound): on the bound
+#: itself, rounding leaves about half the turns so bounded a hair over it
+_BOUND_INSIDE = 1e-9
+
+
 def _bounded_turn(prev: np.ndarray, x: np.ndarray, limit_deg: float) -> np.ndarray:
     """State x with its body's turn from state ``prev`` bounded to ``limit_deg`` (the
-    rest of the turn left out, along the shortest path)."""
+    rest of the turn left out, along the shortest path); the turn of a state so bounded is
+    within ``limit_deg`` as ``body_turn_deg`` measures it."""
     from scipy.spatial.transform import Rotation, Slerp
 
     turn = body_turn_deg(prev, x)
@@ -393,8 +399,25 @@ def _bounded_turn(prev: np.ndarray, x: np.ndarray, limit_deg: float) -> np.ndarr
         return x
     out = x.copy()
     pair = Rotation.from_quat(np.stack([prev[3:7], x[3:7]]))
-    out[3:7] = Slerp([0.0, 1.0], pair)(limit_deg / turn).as_quat()
+    out[3:7] = Slerp([0.0, 1.0], pair)(limit_deg * (1.0 - _BOUND_INSIDE) / turn).as_quat()
     return out
+
+
+def _bound_two_views(model, upd, P_pred, prev: np.ndarray, limit_deg: float, n_cameras: int,
+                     correspond, refine, fcfg):
+    """In a frame only two views see, an update whose body turned faster than a fly can
+    from state ``prev``, with the turn bounded to ``limit_deg``, the wings kept where the
+    fit (or the search for a lost wing) put them, not fitted again from the prediction as
+    :func:`_limit_body_rate` does (a wing found again would be lost again). With only two
+    cameras the state so bounded is then fitted again from itself, the wings not moving the
+    body, and bounded again; where a rig of more cameras has lost the fly from a view (its
+    exit) it is not (README, "The body's bound in two views")."""
+    upd.x = _bounded_turn(prev, upd.x, limit_deg)
+    if n_cameras == 2:
+        upd = update(model, upd.x, P_pred, correspond,
+                     replace(fcfg, wings_inform_body=False), refine)
+        upd.x = _bounded_turn(prev, upd.x, limit_deg)
+    return upd
 
 
 def _limit_body_rate(model, upd, x_pred, P_pred, prev: np.ndarray, dt: float, correspond,
@@ -690,10 +713,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                                                correspond, refine, cfg)
                 if (n_views == 2 and cfg.max_body_rate_deg_s is not None
                         and body_turn_deg(states[-1], upd.x) > cfg.max_body_rate_deg_s * dt):
-                    # in two views the body's turn is bounded and the wings kept where the
-                    # fit (or the search for a lost wing) put them: fitted again from the
-                    # prediction, as below, a wing found again is lost again
-                    upd.x = _bounded_turn(states[-1], upd.x, cfg.max_body_rate_deg_s * dt)
+                    upd = _bound_two_views(model, upd, P_pred, states[-1],
+                                           cfg.max_body_rate_deg_s * dt, n_cam, correspond,
+                                           refine, fcfg)
                     masks = None
             t3 = time.perf_counter()
             timing["register+update"] += t3 - t2
