@@ -498,6 +498,52 @@ def test_a_fit_that_turns_the_body_faster_than_a_fly_is_bounded(clean_recording)
     assert not slowed and same is out
 
 
+def test_in_two_views_a_bounded_body_keeps_its_wings_or_with_two_cameras_is_fitted_again(
+        clean_recording):
+    """Seen by two of three cameras (the fly has left a view), a body turned faster than
+    the bound has its turn bounded and its wings kept as the fit left them; with only two
+    cameras the bounded state is fitted again, the wings closer to the truth."""
+    import copy
+
+    from scipy.spatial.transform import Rotation
+
+    from flytrack.filter import FilterConfig, update
+    from flytrack.model import body_turn_deg
+    from flytrack.track import _bound_two_views
+
+    rec, model, targets, x_true = _at_frame(clean_recording, 5)
+    targets = list(targets)
+    targets[2] = None
+
+    def world(x, s):  # a wing's orientation in the world
+        return Rotation.from_quat(x[3:7]) * Rotation.from_quat(x[s])
+
+    def wing_error(x):  # each wing's turn from the truth in the world, deg
+        return [np.degrees((world(x, s).inv() * world(x_true, s)).magnitude())
+                for s in (slice(7, 11), slice(11, 15))]
+
+    bad = x_true.copy()
+    bad[3:7] = (Rotation.from_quat(x_true[3:7]) * Rotation.from_euler("x", 25, degrees=True)
+                ).as_quat()
+    bad[7:11] = (Rotation.from_quat(x_true[7:11]) * Rotation.from_euler("y", 20, degrees=True)
+                 ).as_quat()
+    P = np.diag(np.r_[np.full(3, 0.01), np.full(4, 0.003), np.full(8, 0.02)] ** 2)
+
+    def correspond(x):
+        return register(model, x, rec.cameras, targets)
+
+    cfg = FilterConfig(iterations=3, full_every=1)
+    upd = update(model, bad, P, correspond, cfg, x_start=bad)
+    assert body_turn_deg(x_true, upd.x) > 10
+    kept = _bound_two_views(model, copy.deepcopy(upd), P, x_true, 5.0, 3, correspond, None,
+                            cfg)
+    assert body_turn_deg(x_true, kept.x) <= 5.0
+    assert np.array_equal(kept.x[7:], upd.x[7:])
+    fitted = _bound_two_views(model, copy.deepcopy(upd), P, x_true, 5.0, 2, correspond, None,
+                              cfg)
+    assert body_turn_deg(x_true, fitted.x) <= 5.0
+    assert np.mean(wing_error(fitted.x)) < np.mean(wing_error(kept.x)) - 2.0
+
 @given(st.integers(0, 2**32 - 1), st.floats(0.5, 20.0))
 def test_a_bounded_turn_is_within_its_bound_and_goes_as_far_as_it_allows(seed, limit):
     """Bounded exactly to its limit, a turn came out a rounding error over it in about half
