@@ -537,17 +537,18 @@ def test_in_two_views_a_bounded_body_keeps_its_wings_or_with_two_cameras_is_fitt
     assert body_turn_deg(x_true, upd.x) > 10
     kept = _bound_two_views(model, copy.deepcopy(upd), P, x_true, 5.0, 3, correspond, None,
                             cfg)
-    assert body_turn_deg(x_true, kept.x) <= 5.0
+    assert body_turn_deg(x_true, kept.x) <= 5.0 + 1e-6
     assert np.array_equal(kept.x[7:], upd.x[7:])
     fitted = _bound_two_views(model, copy.deepcopy(upd), P, x_true, 5.0, 2, correspond, None,
                               cfg)
-    assert body_turn_deg(x_true, fitted.x) <= 5.0
+    assert body_turn_deg(x_true, fitted.x) <= 5.0 + 1e-6
     assert np.mean(wing_error(fitted.x)) < np.mean(wing_error(kept.x)) - 2.0
 
 @given(st.integers(0, 2**32 - 1), st.floats(0.5, 20.0))
-def test_a_bounded_turn_is_within_its_bound_and_goes_as_far_as_it_allows(seed, limit):
-    """Bounded exactly to its limit, a turn came out a rounding error over it in about half
-    of such cases, and a second bound of the same limit then fitted the frame again."""
+def test_a_bounded_turn_goes_as_far_as_its_bound_allows(seed, limit):
+    """A turn is bounded to its limit (to a rounding error: over it in about half of such
+    cases, which is why a frame bounded in two views is not bounded again), the rest of the
+    state left as it is."""
     from flytrack.model import body_turn_deg
     from flytrack.track import _bounded_turn
 
@@ -558,8 +559,7 @@ def test_a_bounded_turn_is_within_its_bound_and_goes_as_far_as_it_allows(seed, l
         x[s] /= np.linalg.norm(x[s])
     turn = body_turn_deg(prev, x)
     out = _bounded_turn(prev, x, limit)
-    assert body_turn_deg(prev, out) <= limit
-    assert body_turn_deg(prev, out) >= min(turn, limit) - 1e-6
+    assert abs(body_turn_deg(prev, out) - min(turn, limit)) < 1e-6
     assert np.array_equal(out[:3], x[:3]) and np.array_equal(out[7:], x[7:])
 
 

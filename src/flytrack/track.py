@@ -383,15 +383,10 @@ def unusable_views(model: FlyModel, x: np.ndarray, cameras, targets) -> list[tup
     return out
 
 
-#: how far inside its bound a bounded turn is put (a fraction of the bound): on the bound
-#: itself, rounding leaves about half the turns so bounded a hair over it
-_BOUND_INSIDE = 1e-9
-
-
 def _bounded_turn(prev: np.ndarray, x: np.ndarray, limit_deg: float) -> np.ndarray:
     """State x with its body's turn from state ``prev`` bounded to ``limit_deg`` (the
     rest of the turn left out, along the shortest path); the turn of a state so bounded is
-    within ``limit_deg`` as ``body_turn_deg`` measures it."""
+    ``limit_deg`` to a rounding error, over it as often as under."""
     from scipy.spatial.transform import Rotation, Slerp
 
     turn = body_turn_deg(prev, x)
@@ -399,7 +394,7 @@ def _bounded_turn(prev: np.ndarray, x: np.ndarray, limit_deg: float) -> np.ndarr
         return x
     out = x.copy()
     pair = Rotation.from_quat(np.stack([prev[3:7], x[3:7]]))
-    out[3:7] = Slerp([0.0, 1.0], pair)(limit_deg * (1.0 - _BOUND_INSIDE) / turn).as_quat()
+    out[3:7] = Slerp([0.0, 1.0], pair)(limit_deg / turn).as_quat()
     return out
 
 
@@ -708,6 +703,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             else:
                 upd = update(model, x_pred, P_pred, correspond, fcfg, refine)
             masks = None  # the final state's part masks, once rendered
+            bounded = False  # the body's turn bounded in two views (not bounded again)
             if not first and cfg.recover.enabled and len(upd.corr):
                 upd, _, masks = _recover_wings(model, upd, x_pred, P_pred, cams, targets,
                                                correspond, refine, cfg)
@@ -716,7 +712,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                     upd = _bound_two_views(model, upd, P_pred, states[-1],
                                            cfg.max_body_rate_deg_s * dt, n_cam, correspond,
                                            refine, fcfg)
-                    masks = None
+                    masks, bounded = None, True
             t3 = time.perf_counter()
             timing["register+update"] += t3 - t2
             nc = upd.corr.per_camera(n_cam)
@@ -728,7 +724,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 rpx = float("nan")
                 ev = dict.fromkeys(EVIDENCE, np.nan)
             else:
-                if not first and cfg.max_body_rate_deg_s is not None:
+                if not first and cfg.max_body_rate_deg_s is not None and not bounded:
+                    # (bounded in two views, the body's turn is the limit to a rounding
+                    # error, over it in about half such frames: not fitted again)
                     upd, slowed = _limit_body_rate(model, upd, x_pred, P_pred, states[-1], dt,
                                                    correspond, refine, fcfg,
                                                    cfg.max_body_rate_deg_s)
