@@ -468,27 +468,39 @@ def test_the_window_search_finds_the_brute_force_best_window(seed, quaternion):
         assert cost == pytest.approx(min(costs), rel=1e-12)
 
 
-def test_a_fit_that_turns_the_body_faster_than_a_fly_is_bounded(clean_recording):
-    """A body turned 25 deg in one frame (a wing dragging it) is fitted again with the wings
-    kept from moving the body, and ends within the rate limit of the previous frame."""
+def _body_turned_fit(rec_dir, targets, turn_wing=False):
+    """Frame 5's true state, a fit from it with the body turned 25 deg in one frame (and the
+    left wing 20 deg, with ``turn_wing``), its covariance, correspondence and filter config."""
     from scipy.spatial.transform import Rotation
 
     from flytrack.filter import FilterConfig, update
-    from flytrack.model import body_turn_deg
-    from flytrack.track import _limit_body_rate
 
-    rec, model, targets, x_true = _at_frame(clean_recording, 5)
-    prev = x_true.copy()
+    rec, model, own, x_true = _at_frame(rec_dir, 5)
+    targets = own if targets is None else targets(own)
     bad = x_true.copy()
     bad[3:7] = (Rotation.from_quat(x_true[3:7]) * Rotation.from_euler("x", 25, degrees=True)
                 ).as_quat()
+    if turn_wing:
+        bad[7:11] = (Rotation.from_quat(x_true[7:11])
+                     * Rotation.from_euler("y", 20, degrees=True)).as_quat()
     P = np.diag(np.r_[np.full(3, 0.01), np.full(4, 0.003), np.full(8, 0.02)] ** 2)
 
     def correspond(x):
         return register(model, x, rec.cameras, targets)
 
     cfg = FilterConfig(iterations=3, full_every=1)
-    upd = update(model, bad, P, correspond, cfg, x_start=bad)
+    return model, x_true, bad, P, correspond, cfg, update(model, bad, P, correspond, cfg,
+                                                            x_start=bad)
+
+
+def test_a_fit_that_turns_the_body_faster_than_a_fly_is_bounded(clean_recording):
+    """A body turned 25 deg in one frame (a wing dragging it) is fitted again with the wings
+    kept from moving the body, and ends within the rate limit of the previous frame."""
+    from flytrack.model import body_turn_deg
+    from flytrack.track import _limit_body_rate
+
+    model, x_true, bad, P, correspond, cfg, upd = _body_turned_fit(clean_recording, None)
+    prev = x_true.copy()
     assert body_turn_deg(prev, upd.x) > 10  # the fit alone cannot undo 25 deg in a frame
     dt = 1 / 6000.0
     out, slowed = _limit_body_rate(model, upd, bad, P, prev, dt, correspond, None, cfg, 3.0e4)
@@ -507,13 +519,14 @@ def test_in_two_views_a_bounded_body_keeps_its_wings_or_with_two_cameras_is_fitt
 
     from scipy.spatial.transform import Rotation
 
-    from flytrack.filter import FilterConfig, update
     from flytrack.model import body_turn_deg
     from flytrack.track import _bound_two_views
 
-    rec, model, targets, x_true = _at_frame(clean_recording, 5)
-    targets = list(targets)
-    targets[2] = None
+    def two_views(targets):
+        return [*targets[:2], None]
+
+    model, x_true, bad, P, correspond, cfg, upd = _body_turned_fit(clean_recording, two_views,
+                                                                   turn_wing=True)
 
     def world(x, s):  # a wing's orientation in the world
         return Rotation.from_quat(x[3:7]) * Rotation.from_quat(x[s])
@@ -522,18 +535,6 @@ def test_in_two_views_a_bounded_body_keeps_its_wings_or_with_two_cameras_is_fitt
         return [np.degrees((world(x, s).inv() * world(x_true, s)).magnitude())
                 for s in (slice(7, 11), slice(11, 15))]
 
-    bad = x_true.copy()
-    bad[3:7] = (Rotation.from_quat(x_true[3:7]) * Rotation.from_euler("x", 25, degrees=True)
-                ).as_quat()
-    bad[7:11] = (Rotation.from_quat(x_true[7:11]) * Rotation.from_euler("y", 20, degrees=True)
-                 ).as_quat()
-    P = np.diag(np.r_[np.full(3, 0.01), np.full(4, 0.003), np.full(8, 0.02)] ** 2)
-
-    def correspond(x):
-        return register(model, x, rec.cameras, targets)
-
-    cfg = FilterConfig(iterations=3, full_every=1)
-    upd = update(model, bad, P, correspond, cfg, x_start=bad)
     assert body_turn_deg(x_true, upd.x) > 10
     kept = _bound_two_views(model, copy.deepcopy(upd), P, x_true, 5.0, 3, correspond, None,
                             cfg)
