@@ -247,3 +247,48 @@ def test_a_wing_two_views_see_along_their_plane_is_turned_back_where_it_covers_t
                                               [side], rec.cameras, overlap)
             assert _turn_deg(x[sl], truth[k][sl]) < 10
     assert tried  # the recording has such a wing
+
+
+def test_a_wing_is_fitted_again_from_the_neighbouring_beats_only_where_the_images_agree(
+        two_views):
+    rec, truth, model = two_views
+    P = process_noise(FilterConfig(), 1.0 / rec.fps)
+    # the wingbeats' starts alone: no turn in the plane of the views or about the span
+    cfg = replace(SpanSearchConfig(), plane_offsets_deg=(), offsets_deg=())
+    k = 1
+    targets = frame_targets(rec, k, search_px=10.0)
+
+    def correspond(z):
+        return register(model, z, rec.cameras, targets)
+
+    def overlap(z):
+        return mean_iou(silhouette_iou(part_masks(model, z, rec.cameras, targets), targets))
+
+    tried = 0
+    for side, sl in (("left_wing", slice(7, 11)), ("right_wing", slice(11, 15))):
+        axis = two_view_axis(model, truth[k], correspond(truth[k]), side, rec.cameras,
+                             SpanSearchConfig())
+        if axis is None:
+            continue
+        fit = update(model, turned_in_plane(truth[k], side, axis, 40.0), P, correspond,
+                     FilterConfig(iterations=10, full_every=1))
+        if _turn_deg(fit.x[sl], truth[k][sl]) < 20:
+            continue  # the fit found it by itself
+        tried += 1
+        # offered where the beats before and after had it (here: the truth, and a pose
+        # turned the other way), the search takes the one the images agree with
+        wrong = turned_in_plane(truth[k], side, axis, -40.0)[sl]
+        x, changed = search_frame(model, fit.x, correspond, P, FilterConfig(), cfg, [side],
+                                  rec.cameras, overlap, {side: [wrong, truth[k][sl]]})
+        assert changed == [side]
+        assert _turn_deg(x[sl], truth[k][sl]) < 10
+        # a wing where it is is not moved to where a beat puts it wrongly
+        x, changed = search_frame(model, truth[k], correspond, P, FilterConfig(), cfg, [side],
+                                  rec.cameras, overlap, {side: [wrong]})
+        assert changed == []
+        np.testing.assert_array_equal(x, truth[k])
+        # nor is anything offered without the overlap to judge by
+        x, changed = search_frame(model, fit.x, correspond, P, FilterConfig(), cfg, [side],
+                                  None, None, {side: [truth[k][sl]]})
+        assert changed == []
+    assert tried  # the recording has such a wing

@@ -28,6 +28,12 @@ whatever its residual, first turned in that plane by each of ``plane_offsets_deg
 turned fit taken where the model's silhouettes overlap the foreground better by
 ``plane_gain`` (IoU); then about its span as above.
 
+In a frame two views see, each wing is also fitted again from where the wingbeats before
+and after had it (wingbeat.py), where those agree with each other and not with the track: a
+fit taken where the model's silhouettes overlap the foreground better by
+``wingbeat_gain`` (IoU) and its wing's edges fit no worse, an edge one fit did not match
+counting ``wingbeat_miss_px``; then it is searched about its span as above.
+
 Done once the track is whole (after the two passes' choice, before the turn-over about the
 span is resolved, which is blind to this: a turn of 180 deg leaves the silhouette), a
 frame's change does not feed the next frame's prediction. A frame it changed is judged
@@ -52,6 +58,7 @@ from .filter import FilterConfig, mean_residual_px, process_noise, update
 from .model import WING_SIDES, WING_SLICES, FlyModel
 from .recover import mean_iou, part_masks, silhouette_iou
 from .register import GROUP_INDEX, RegisterConfig, register
+from .wingbeat import wingbeat_starts
 from .wingflip import turn_about_span
 
 __all__ = ["SpanSearchConfig", "frame_measures", "judged_again", "part_residual_px",
@@ -85,6 +92,17 @@ class SpanSearchConfig:
     plane_gain: float = 0.01
     #: edges a view needs of a wing to count as seeing it
     plane_min_edges: int = 5
+    #: in a frame two views see (a two-camera rig, or a fly out of a view), each wing also
+    #: fitted again from where it was one wingbeat before and one after (wingbeat.py),
+    #: where those agree and point its span more than ``wingbeat_deg`` away; a fit
+    #: taken where the model's silhouettes overlap the foreground better by
+    #: ``wingbeat_gain`` (IoU) and its wing's edges fit no worse than ``wingbeat_ratio``
+    #: times the refit's, an edge one of them did not match counting ``wingbeat_miss_px``
+    #: (None: not)
+    wingbeat_deg: float | None = 20.0
+    wingbeat_gain: float = 0.01
+    wingbeat_ratio: float = 1.1
+    wingbeat_miss_px: float = 15.0
 
 
 def part_residual_px(model: FlyModel, x: np.ndarray, corr, group: str) -> tuple[float, int]:
@@ -141,7 +159,7 @@ def two_view_axis(model: FlyModel, x: np.ndarray, corr, side: str, cameras,
 
 def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
                  fcfg: FilterConfig, cfg: SpanSearchConfig, sides,
-                 cameras=None, overlap=None) -> tuple[np.ndarray, list[str]]:
+                 cameras=None, overlap=None, beats=None) -> tuple[np.ndarray, list[str]]:
     """One frame's state with the rotation about the span of each wing of ``sides``
     searched again (see the module), and, with ``cameras`` and ``overlap`` (a state's mean
     silhouette IoU), where two views only see it along their plane
@@ -153,6 +171,29 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
     for side in sides:
         if again is None:
             again = update(model, x, P, correspond, fit)
+        starts = [] if beats is None or overlap is None else beats.get(side, [])
+        if starts:
+            # where the wingbeats before and after had it: taken where the images agree
+            base, n = part_residual_px(model, again.x, again.corr, side)
+            best, best_o = None, overlap(again.x) + cfg.wingbeat_gain
+            for q in starts:
+                x0 = np.array(x, float)
+                x0[WING_SLICES[side]] = q
+                cand = update(model, x, P, correspond, fit, x_start=x0)
+                r, m = part_residual_px(model, cand.x, cand.corr, side)
+                # the wing's edges, one that either fit did not match counting miss_px (a
+                # wing fitted to the wrong edges keeps few, and fits them well)
+                top = max(n, m)
+                if not (m and top and (r * m + (top - m) * cfg.wingbeat_miss_px)
+                        <= cfg.wingbeat_ratio * ((base if n else 0.0) * n
+                                                 + (top - n) * cfg.wingbeat_miss_px)):
+                    continue
+                o = overlap(cand.x)
+                if o > best_o:
+                    best, best_o = cand, o
+            if best is not None:
+                x, again = best.x, best
+                changed.append(side)
         axis = (None if overlap is None else
                 two_view_axis(model, again.x, again.corr, side, cameras, cfg))
         if axis is not None:
@@ -212,10 +253,12 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
                                 read_workers=read_workers, process=process)
 
     # each wing's own edges at the track's poses, and how well the track's wings fit
-    fits, planar = {}, set()
+    fits, planar, two = {}, set(), set()
     for k, targets in segmented(rows):
         x = result.state[rows[int(k)]]
         corr = register(model, x, rec.cameras, targets, register_cfg)
+        if sum(t is not None for t in targets) <= 2:
+            two.add(int(k))  # a frame two views see (or one)
         for side in WING_SIDES:
             r, n = part_residual_px(model, x, corr, side)
             if n:
@@ -229,11 +272,25 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
     for (k, side), r in fits.items():
         if r > worse or (k, side) in planar:
             todo.setdefault(k, []).append(side)
+    beats = {}  # frame -> wing -> its starts from the wingbeats before and after
+    if cfg.wingbeat_deg is not None and np.all(np.diff(result.frames) == 1):
+        usable = np.zeros(result.n, bool)
+        usable[list(rows.values())] = True
+        for (i, side), starts in wingbeat_starts(result.state, usable, result.fps,
+                                                 min_deg=cfg.wingbeat_deg).items():
+            k = int(result.frames[i])
+            if k in two and (k, side) in fits:
+                beats.setdefault(k, {})[side] = starts
+                if side not in todo.get(k, []):
+                    todo.setdefault(k, []).append(side)
+        for k in todo:  # in the wings' order, as ever
+            todo[k] = [s for s in WING_SIDES if s in todo[k]]
     state = result.state.copy()
     work = (model, rec.cameras, P, filter_cfg, register_cfg, cfg, rules is not None)
     measured = {}  # frame -> its measures at the pose the search left (frame_measures)
     for _ in range(max(1, cfg.rounds)):  # each round the wings the last one changed, again
-        jobs = ((k, state[rows[k]], targets, todo[k]) for k, targets in segmented(todo))
+        jobs = ((k, state[rows[k]], targets, todo[k], beats.get(k))
+                for k, targets in segmented(todo))
         again = {}
         for k, x, changed, measures in _searched(work, jobs,
                                                  cfg.workers if len(todo) > 1 else 1):
@@ -243,7 +300,7 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
                 measured[k] = measures
             for s in changed:
                 out[s].append(k)
-        todo = again
+        todo, beats = again, {}  # the wingbeats' starts once
         if not todo:
             break
     out = {s: sorted(set(v)) for s, v in out.items()}
@@ -307,7 +364,7 @@ def _search_job(job):
     it changed a wing and the track is to be judged again, the frame's measures at the new
     state (:func:`frame_measures`), else None)."""
     model, cameras, P, filter_cfg, register_cfg, cfg, judge = _WORK
-    k, x, targets, sides = job
+    k, x, targets, sides, beats = job
 
     def correspond(z):
         return register(model, z, cameras, targets, register_cfg)
@@ -316,7 +373,7 @@ def _search_job(job):
         return mean_iou(silhouette_iou(part_masks(model, z, cameras, targets), targets))
 
     x, changed = search_frame(model, x, correspond, P, filter_cfg, cfg, sides, cameras,
-                              overlap)
+                              overlap, beats)
     measures = (frame_measures(model, x, cameras, targets, register_cfg)
                 if changed and judge else None)
     return k, x, changed, measures
