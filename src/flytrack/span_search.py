@@ -163,8 +163,9 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
     """One frame's state with the rotation about the span of each wing of ``sides``
     searched again (see the module), and, with ``cameras`` and ``overlap`` (a state's mean
     silhouette IoU), where two views only see it along their plane
-    (:func:`two_view_axis`), its turn in that plane; and the wings whose search changed
-    it."""
+    (:func:`two_view_axis`), its turn in that plane, and with ``beats`` too (wing -> its
+    orientations one wingbeat before and after, wingbeat.wingbeat_starts), first its fits
+    from those; and the wings whose search changed it."""
     fit = replace(fcfg, iterations=cfg.iterations)
     changed = []
     again = None  # the refit from x, while x is the frame's pose
