@@ -157,6 +157,24 @@ def two_view_axis(model: FlyModel, x: np.ndarray, corr, side: str, cameras,
     return normal
 
 
+def _with_wing(x: np.ndarray, side: str, q: np.ndarray) -> np.ndarray:
+    """The state with wing ``side``'s orientation (wing -> body quaternion) set to q."""
+    out = np.array(x, float)
+    out[WING_SLICES[side]] = q
+    return out
+
+
+def _most_overlap(fits, overlap, floor: float):
+    """Of the fits (filter updates, in order), the first whose silhouettes overlap the
+    foreground most, where that is over ``floor``; None where none is."""
+    best, best_o = None, floor
+    for cand in fits:
+        o = overlap(cand.x)
+        if o > best_o:
+            best, best_o = cand, o
+    return best
+
+
 def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
                  fcfg: FilterConfig, cfg: SpanSearchConfig, sides,
                  cameras=None, overlap=None, beats=None) -> tuple[np.ndarray, list[str]]:
@@ -176,22 +194,20 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
         if starts:
             # where the wingbeats before and after had it: taken where the images agree
             base, n = part_residual_px(model, again.x, again.corr, side)
-            best, best_o = None, overlap(again.x) + cfg.wingbeat_gain
-            for q in starts:
-                x0 = np.array(x, float)
-                x0[WING_SLICES[side]] = q
-                cand = update(model, x, P, correspond, fit, x_start=x0)
-                r, m = part_residual_px(model, cand.x, cand.corr, side)
+
+            def fits_no_worse(cand, base=base, n=n, side=side):
                 # the wing's edges, one that either fit did not match counting miss_px (a
                 # wing fitted to the wrong edges keeps few, and fits them well)
+                r, m = part_residual_px(model, cand.x, cand.corr, side)
                 top = max(n, m)
-                if not (m and top and (r * m + (top - m) * cfg.wingbeat_miss_px)
-                        <= cfg.wingbeat_ratio * ((base if n else 0.0) * n
-                                                 + (top - n) * cfg.wingbeat_miss_px)):
-                    continue
-                o = overlap(cand.x)
-                if o > best_o:
-                    best, best_o = cand, o
+                return bool(m and top and (r * m + (top - m) * cfg.wingbeat_miss_px)
+                            <= cfg.wingbeat_ratio * ((base if n else 0.0) * n
+                                                     + (top - n) * cfg.wingbeat_miss_px))
+
+            fits = (update(model, x, P, correspond, fit, x_start=_with_wing(x, side, q))
+                    for q in starts)
+            best = _most_overlap((c for c in fits if fits_no_worse(c)), overlap,
+                                 overlap(again.x) + cfg.wingbeat_gain)
             if best is not None:
                 x, again = best.x, best
                 changed.append(side)
@@ -201,13 +217,10 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
             # along the plane the wing's edges fit a wrong turn as well as the right one
             # (they lie along the same lines): what tells is how much of the silhouettes
             # the model covers
-            best, best_o = None, overlap(again.x) + cfg.plane_gain
-            for deg in cfg.plane_offsets_deg:
-                cand = update(model, x, P, correspond, fit,
-                              x_start=turned_in_plane(x, side, axis, deg))
-                o = overlap(cand.x)
-                if o > best_o:
-                    best, best_o = cand, o
+            fits = (update(model, x, P, correspond, fit,
+                           x_start=turned_in_plane(x, side, axis, deg))
+                    for deg in cfg.plane_offsets_deg)
+            best = _most_overlap(fits, overlap, overlap(again.x) + cfg.plane_gain)
             if best is not None:
                 x, again = best.x, best
                 changed.append(side)
