@@ -128,6 +128,16 @@ def mean_residual_px(model: FlyModel, x: np.ndarray, corr: Correspondences) -> f
     return float(np.mean(r))
 
 
+def missed_edges_cost(residual_px, count, miss_px: float) -> np.ndarray:
+    """How badly each of several fits fits its edges: its mean residual ``residual_px``
+    (px) over ``count`` edges, taken over the most edges any of them matched, an edge it
+    did not match counting ``miss_px`` (a fit that lost its edges has a small mean residual
+    over the few it kept). NaN for all where none has an edge."""
+    r, n = np.asarray(residual_px, float), np.asarray(count, float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (np.where(n > 0, r, 0.0) * n + (n.max() - n) * miss_px) / n.max()
+
+
 def update(model: FlyModel, x_pred: np.ndarray, P_pred: np.ndarray,
            correspond: Callable[[np.ndarray], Correspondences], cfg: FilterConfig | None = None,
            refine: Callable[[np.ndarray, Correspondences], Correspondences] | None = None,

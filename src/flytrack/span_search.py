@@ -54,7 +54,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .filter import FilterConfig, mean_residual_px, process_noise, update
+from .filter import FilterConfig, mean_residual_px, missed_edges_cost, process_noise, update
 from .model import WING_SIDES, WING_SLICES, FlyModel
 from .recover import mean_iou, part_masks, silhouette_iou
 from .register import GROUP_INDEX, RegisterConfig, register
@@ -166,13 +166,20 @@ def _with_wing(x: np.ndarray, side: str, q: np.ndarray) -> np.ndarray:
 
 def _most_overlap(fits, overlap, floor: float):
     """Of the fits (filter updates, in order), the first whose silhouettes overlap the
-    foreground most, where that is over ``floor``; None where none is."""
+    foreground most, where that is over ``floor``, and its overlap; (None, floor) where
+    none is."""
     best, best_o = None, floor
     for cand in fits:
         o = overlap(cand.x)
         if o > best_o:
             best, best_o = cand, o
-    return best
+    return best, best_o
+
+
+def _mark(changed: list, side: str) -> None:
+    """Count a wing among those a frame's search changed, once."""
+    if side not in changed:
+        changed.append(side)
 
 
 def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
@@ -187,9 +194,10 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
     fit = replace(fcfg, iterations=cfg.iterations)
     changed = []
     again = None  # the refit from x, while x is the frame's pose
+    again_o = None  # its overlap, once measured
     for side in sides:
         if again is None:
-            again = update(model, x, P, correspond, fit)
+            again, again_o = update(model, x, P, correspond, fit), None
         starts = [] if beats is None or overlap is None else beats.get(side, [])
         if starts:
             # where the wingbeats before and after had it: taken where the images agree
@@ -199,18 +207,17 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
                 # the wing's edges, one that either fit did not match counting miss_px (a
                 # wing fitted to the wrong edges keeps few, and fits them well)
                 r, m = part_residual_px(model, cand.x, cand.corr, side)
-                top = max(n, m)
-                return bool(m and top and (r * m + (top - m) * cfg.wingbeat_miss_px)
-                            <= cfg.wingbeat_ratio * ((base if n else 0.0) * n
-                                                     + (top - n) * cfg.wingbeat_miss_px))
+                cost = missed_edges_cost([base, r], [n, m], cfg.wingbeat_miss_px)
+                return bool(m and cost[1] <= cfg.wingbeat_ratio * cost[0])
 
             fits = (update(model, x, P, correspond, fit, x_start=_with_wing(x, side, q))
                     for q in starts)
-            best = _most_overlap((c for c in fits if fits_no_worse(c)), overlap,
-                                 overlap(again.x) + cfg.wingbeat_gain)
+            again_o = overlap(again.x) if again_o is None else again_o
+            best, o = _most_overlap((c for c in fits if fits_no_worse(c)), overlap,
+                                    again_o + cfg.wingbeat_gain)
             if best is not None:
-                x, again = best.x, best
-                changed.append(side)
+                x, again, again_o = best.x, best, o
+                _mark(changed, side)
         axis = (None if overlap is None else
                 two_view_axis(model, again.x, again.corr, side, cameras, cfg))
         if axis is not None:
@@ -220,10 +227,11 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
             fits = (update(model, x, P, correspond, fit,
                            x_start=turned_in_plane(x, side, axis, deg))
                     for deg in cfg.plane_offsets_deg)
-            best = _most_overlap(fits, overlap, overlap(again.x) + cfg.plane_gain)
+            again_o = overlap(again.x) if again_o is None else again_o
+            best, o = _most_overlap(fits, overlap, again_o + cfg.plane_gain)
             if best is not None:
-                x, again = best.x, best
-                changed.append(side)
+                x, again, again_o = best.x, best, o
+                _mark(changed, side)
         base, n = part_residual_px(model, again.x, again.corr, side)
         if not n:
             continue
@@ -235,8 +243,7 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
                 best, best_r = cand.x, r
         if best is not None:
             x, again = best, None
-            if side not in changed:
-                changed.append(side)
+            _mark(changed, side)
     return x, changed
 
 

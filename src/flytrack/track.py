@@ -21,7 +21,7 @@ import numpy as np
 
 from .autoinit import auto_initialize
 from .errors import RecordingError
-from .filter import FilterConfig, process_noise, update
+from .filter import FilterConfig, missed_edges_cost, process_noise, update
 from .init import pose_from_landmarks, registration_model, triangulate_init_points
 from .io import Recording
 from .kinematics import finite_runs
@@ -359,10 +359,9 @@ def _rival_costs(fits, miss_px: float) -> np.ndarray:
     n = np.array([len(f.corr) for f in fits], float)
     ok = np.array([len(f.corr) > 0 and np.isfinite(f.residual_px) for f in fits])
     r = np.array([f.residual_px if k else 0.0 for f, k in zip(fits, ok, strict=True)])
-    top = n.max()
-    if not top > 0:
+    if not n.max() > 0:
         return np.full(len(fits), np.inf)
-    return np.where(ok, (r * n + (top - n) * miss_px) / top, np.inf)
+    return np.where(ok, missed_edges_cost(r, n, miss_px), np.inf)
 
 
 def unusable_views(model: FlyModel, x: np.ndarray, cameras, targets) -> list[tuple[int, str]]:

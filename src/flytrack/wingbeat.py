@@ -101,9 +101,8 @@ def local_period(stroke: np.ndarray, fps: float, *, min_hz: float = 60.0,
     filled = np.where(np.isfinite(local), local, np.inf)
     best = np.argmin(filled, axis=0)
     value = filled[best, np.arange(n)]
-    with np.errstate(invalid="ignore"):
-        good = (np.isfinite(value) & (spread >= np.deg2rad(min_spread_deg))
-                & (value <= max_mismatch * 2.0 * spread))
+    good = (np.isfinite(value) & (spread >= np.deg2rad(min_spread_deg))
+            & (value <= max_mismatch * 2.0 * spread))
     out = np.where(good, periods[best], 0)
     # a stretch that repeats less (a few frames the track lost) takes the period of the
     # nearest frame that repeats, within a beat of it
