@@ -25,6 +25,7 @@ from flytrack.span_search import SpanSearchConfig
 from flytrack.synth import SynthConfig, make_trajectory, synthesize
 from flytrack.track import (
     TrackConfig,
+    TrackResult,
     clicked_axis_turn,
     track_recording,
     turn_body_frame,
@@ -661,6 +662,67 @@ def test_a_wing_turned_about_its_span_is_taken_from_the_backward_pass(flight_rec
     _wings_both_ways(rec, replace(one, status=status, state=bad), prior, TrackConfig(),
                      make_segmenters(rec))
     assert starts == [43]
+
+
+def _fake_result(states, status, residual, views):
+    """A TrackResult of states (N, 15) with the given statuses, residuals (px) and number
+    of views (of three) that matched edges per frame."""
+    from flytrack.quality import EVIDENCE, PART_STATUS_COLUMNS
+
+    n = len(states)
+    parts = {c: list(status) for c in PART_STATUS_COLUMNS}
+    corr = (np.arange(3)[None, :] < np.asarray(views)[:, None]).astype(int) * 40
+    return TrackResult(
+        frames=np.arange(n), fps=6000.0, state=np.asarray(states, float),
+        covariance=np.zeros((n, 15, 15)), residual_px=np.asarray(residual, float),
+        correspondences=corr, iou=np.full((n, 3), 0.8), status=list(status),
+        iterations=np.ones(n, int), used_prior=np.zeros(n, bool), shape=FlyShape(),
+        camera_names=["a", "b", "c"], timing={}, part_status=parts,
+        evidence={name: np.full(n, np.nan) for name in EVIDENCE})
+
+
+def test_the_first_frames_two_views_see_are_taken_whole_from_the_backward_pass():
+    from flytrack.track import _start_from_back
+
+    n = 12
+    unit = [0.0, 0.0, 0.0, 1.0]
+    back_states = np.array([make_state([0.01 * k, 0.0, 0.0], Rotation.from_euler(
+        "xyz", [0.0, 20.0 + k, 5.0], degrees=True).as_quat(), unit, unit) for k in range(n)])
+    # the first pass's first frames rolled 25 deg off the backward pass's (as from clicks),
+    # settling at frame 6 (frame 3 agrees, but is flagged); frame 9 rolled off again
+    fwd_states = back_states.copy()
+    for k in (0, 1, 2, 4, 5, 9):
+        r = Rotation.from_quat(back_states[k, 3:7]) * Rotation.from_euler("x", 25, degrees=True)
+        fwd_states[k, 3:7] = r.as_quat()
+    fwd_status = ["poor_fit", "ok", "poor_fit", "poor_fit", "poor_fit", "poor_fit"] + ["ok"] * 6
+    fwd_status[9] = "poor_fit"
+    fwd_res = np.full(n, 1.0)
+    fwd_res[[0, 1, 2, 4, 5, 9]] = 3.0  # frame 3 fits its images better than the backward's
+    back_status = ["poor_fit", "ok", "ok", "poor_fit"] + ["ok"] * 8
+    back_res = np.full(n, 1.0)
+    back_res[3] = 4.0
+    views = np.full(n, 2)
+    views[5] = 3  # seen by three views: the first pass's pose is kept
+    fwd = _fake_result(fwd_states, fwd_status, fwd_res, views)
+    back = _fake_result(back_states, back_status, back_res, views)
+    out = _start_from_back(fwd, back, TrackConfig(), 2.5)
+    # taken: 0 (both flagged, the backward's fits better), 2 and 4 (flagged, the backward's
+    # ok) and 1 (both ok, their bodies apart: the backward's fits better); kept: 3 (its own
+    # fits better; flagged, it does not end the first frames), 5 (three views), and from 6
+    # on, where the two first agree on an ok frame (9 too)
+    for k in (0, 1, 2, 4):
+        np.testing.assert_array_equal(out.state[k], back_states[k])
+        assert out.status[k] == back_status[k]
+        assert out.residual_px[k] == back_res[k]
+    for k in [3, 5] + list(range(6, n)):
+        np.testing.assert_array_equal(out.state[k], fwd_states[k])
+        assert out.status[k] == fwd_status[k]
+    assert out.part_status["body_status"][2] == "ok"
+    # nothing to take: the same result
+    assert _start_from_back(back, back, TrackConfig(), 2.5) is back
+    # seen by three views throughout: the first pass's frames are all kept
+    three = _fake_result(fwd_states, fwd_status, fwd_res, np.full(n, 3))
+    assert _start_from_back(three, back, TrackConfig(), 2.5) is three
 
 
 def test_the_wings_chord_profile_is_fitted_to_the_fly_while_tracking(flight_recording):

@@ -909,7 +909,9 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, pr
     lasts until the next. Tracked backwards (predicted by the motion database played
     backwards), the same half-stroke is entered from its other reversal, so the two passes'
     wrong half-strokes seldom coincide, and where they differ the images can choose
-    (README). ``first``, a dict, is given the backward pass's lowest frame -> its state."""
+    (README). Before that, the track's first frames that only two views see are taken
+    whole from that pass where it fits them better (:func:`_start_from_back`). ``first``, a
+    dict, is given the backward pass's lowest frame -> its state."""
     # from the end of the last run of ok frames long enough to trust (an ok frame or two
     # among flagged ones, where the fly leaves the views, is a poor start)
     runs = finite_runs(np.array([st == "ok" for st in result.status]))
@@ -926,6 +928,7 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, pr
     back = flip_result(back, cfg.flip)
     if first is not None and back.n and back.status[0] not in ("predicted", "lost"):
         first[int(back.frames[0])] = back.state[0].copy()  # its lowest frame (frame order)
+    result = _start_from_back(result, back, cfg, length)
     row = {int(f): i for i, f in enumerate(back.frames)}
     cands = []
     for i, k in enumerate(result.frames):
@@ -958,6 +961,34 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, pr
         if all(parts[c][i] == "ok" for c in PART_STATUS_COLUMNS):
             status[i] = "ok"  # the frame is ok when all three parts are (quality.py)
     return replace(result, state=state, part_status=parts, status=status)
+
+
+def _start_from_back(result: TrackResult, back: TrackResult, cfg: TrackConfig,
+                     length: float) -> TrackResult:
+    """The track's first frames, up to the first that is ``ok`` with a body the backward
+    pass's agrees with (``_bodies_agree``), each that only two views see taken whole from
+    the backward pass where that fits its images better (:func:`frame_rank`).
+
+    The first pass starts from the fit to the clicks (or the automatic start). Seen by two
+    views, the body's roll is the angle that fit settles least (on a take-off, 20-30 deg
+    off), and the first pass takes some ten frames to settle it; the backward pass arrives
+    there settled, so until the two agree the images choose between the two whole poses
+    (a wing of one on the body of the other fits neither). Seen by three, the fit to the
+    clicks is the better start: its wings are the clicked ones (README, "The first frames
+    in two views")."""
+    row = {int(f): j for j, f in enumerate(back.frames)}
+    rows = frame_rows(result)
+    taken = 0
+    for i, k in enumerate(result.frames):
+        j = row.get(int(k))
+        if j is None or (result.status[i] == "ok"
+                         and _bodies_agree(result.state[i], back.state[j], cfg, length)):
+            break
+        two = np.count_nonzero(result.correspondences[i] > 0) <= 2
+        if two and frame_rank(back, j) < frame_rank(result, i):
+            rows[int(k)] = (back, j)
+            taken += 1
+    return merge_results(result, rows) if taken else result
 
 
 def frame_rank(result: TrackResult, i: int) -> tuple[int, float]:
