@@ -217,6 +217,52 @@ def test_init_point_errors(flight_recording, tmp_path):
         triangulate_init_points(rec.cameras, pts)
 
 
+def test_the_body_turn_is_not_carried_on_where_the_fly_is_seen_too_little(flight_recording,
+                                                                          monkeypatch,
+                                                                          tmp_path):
+    from dataclasses import replace as with_fields
+
+    import flytrack.track as T
+
+    rec, model, _, truth = _at_frame(flight_recording, 20)
+    cams = rec.cameras
+    # the same cameras with an image too small to hold the fly: it is not whole in them
+    tiny = [with_fields(c, width=8, height=8) for c in cams]
+    cfg = TrackConfig()
+    assert not T._seen_too_little(model, truth, cams, cfg)
+    assert not T._seen_too_little(model, truth, [tiny[0]] + cams[1:], cfg)  # one view cuts it
+    assert T._seen_too_little(model, truth, tiny[:2] + cams[2:], cfg)  # two do
+    assert not T._seen_too_little(model, truth, tiny, replace(cfg, hold_body_views_cut=None))
+    assert not T._seen_too_little(model, truth, tiny, replace(cfg, hold_body_views_cut=3))
+    # where it is held, the prediction's body is the last frame's, and the fit still follows
+    # the body's turn from the images (an escape; here every frame is taken as seen too
+    # little)
+    rec_dir = tmp_path / "escape"
+    synthesize(rec_dir, SynthConfig(fly="model", masks=False, scenario="escape", frames=40,
+                                    size=320, fly_px=80.0, seed=32))
+    predicted, held = [], []
+    real_update = T.update
+
+    def spy(model, x_pred, *a, **kw):
+        predicted.append(np.array(x_pred[3:7]))
+        return real_update(model, x_pred, *a, **kw)
+
+    monkeypatch.setattr(T, "update", spy)
+    monkeypatch.setattr(T, "_seen_too_little", lambda *a: held.append(1) or True)
+    one = replace(TrackConfig(), both_ways=False, click_axis_max_deg=None,
+                  span_search=SpanSearchConfig(enabled=False))
+    out = track_recording(load_recording(rec_dir), config=one)
+    assert len(held) >= out.n - 1  # (frames the wings' outline fit tracks again count twice)
+    true = read_pose_csv(rec_dir / "truth.csv")
+    assert body_turn_deg(true[0], true[-1]) > 10
+    err = np.array([body_turn_deg(out.state[i], true[i]) for i in range(out.n)])
+    assert err.max() < 10 and err[-10:].mean() < 5
+    # each frame's prediction starts from the body of the frame before, not turned on
+    for k in range(1, out.n):
+        q = out.state[k - 1, 3:7]
+        assert min(min(np.abs(p - q).max(), np.abs(p + q).max()) for p in predicted) < 1e-12
+
+
 def test_a_fly_that_leaves_the_view_is_predicted_not_fitted(flight_recording, tmp_path):
     rec_dir = tmp_path / "rec"
     shutil.copytree(flight_recording, rec_dir)

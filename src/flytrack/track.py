@@ -124,6 +124,12 @@ class TrackConfig:
     # 2e4 deg/s); a fit that does was dragged by a wing: fitted again with the wings kept
     # from moving the body, and the body's turn bounded to this
     max_body_rate_deg_s: float | None = 3.0e4
+    # the body's turn is not carried on into a frame whose predicted pose has a part (body,
+    # or either wing) not whole in more than this many views: a fly leaving the views is
+    # seen too little to measure its turn (the quality rules flag such a part, as
+    # QualityConfig.max_views_cut), and a turn carried on from frames seen so little drifts
+    # the body away (None: always carried on)
+    hold_body_views_cut: int | None = 1
     # the wings' chord distribution along the span fitted to the fly (shape_fit.py's
     # fit_wing_profile) from ``fit_wings_frames`` ok frames of the first pass, every
     # ``fit_wings_stride``-th, at their tracked poses; the rest is tracked with it when it
@@ -440,6 +446,15 @@ def _freed_wing(P: np.ndarray, side: str, cfg: TrackConfig) -> np.ndarray:
     return out
 
 
+def _seen_too_little(model, x: np.ndarray, cams, cfg: TrackConfig) -> bool:
+    """Whether a part (body, either wing) at state x is not whole in more than
+    ``cfg.hold_body_views_cut`` views (:func:`flytrack.quality.views_cut`)."""
+    if cfg.hold_body_views_cut is None:
+        return False
+    cut = views_cut(model, x, cams, cfg.register.border_px)
+    return max(cut.values()) > cfg.hold_body_views_cut
+
+
 def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine, cfg):
     """The update with each lost wing searched for again (recover.py), which wings were
     lost, and the part masks of the returned state when they were made (else None).
@@ -660,6 +675,9 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                 else:
                     x_pred = since[-1]
                 P_pred = P + Q
+                if _seen_too_little(model, x_pred, cams, cfg):
+                    x_pred = x_pred.copy()
+                    x_pred[3:7] = since[-1][3:7]  # the body's orientation held
             t2 = time.perf_counter()
             timing["predict"] += t2 - t1
 
