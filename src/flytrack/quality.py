@@ -67,7 +67,8 @@ def views_cut(model, x: np.ndarray, cameras, margin_px: float) -> dict[str, int]
     X = np.concatenate(list(pts.values()))
     out = dict.fromkeys(pts, 0)
     for cam in cameras:  # one projection a view, then each part's share of it
-        inside = (cam.depth(X) > 0) & cam.in_image(cam.project(X), margin_px)
+        Xc = cam.to_camera(X)
+        inside = (Xc[:, 2] > 0) & cam.in_image(cam.project_camera(Xc), margin_px)
         for p, whole in zip(pts, np.logical_and.reduceat(inside, np.r_[0, ends[:-1]]),
                             strict=True):
             out[p] += int(not whole)
