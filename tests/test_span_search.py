@@ -71,10 +71,11 @@ def clean(tmp_path_factory):
     return rec, read_pose_csv(out / "truth.csv"), registration_model(FlyShape())
 
 
-@pytest.mark.parametrize("deg", [-50.0, 50.0])
-def test_a_wing_the_fit_left_turned_about_its_span_is_found_again(clean, deg):
+@pytest.mark.parametrize(("k", "deg"), [(3, -50.0), (3, 50.0), (3, -130.0), (5, -110.0)])
+def test_a_wing_the_fit_left_turned_about_its_span_is_found_again(clean, k, deg):
+    # (turned by more than 90 deg: the fit leaves it 84-125 deg off, where starts turned
+    # by 60 do not reach it)
     rec, truth, model = clean
-    k = 3
     targets = frame_targets(rec, k, search_px=10.0)
 
     def correspond(z):
@@ -87,8 +88,43 @@ def test_a_wing_the_fit_left_turned_about_its_span_is_found_again(clean, deg):
     x, changed = search_frame(model, fit.x, correspond, P, FilterConfig(), SpanSearchConfig(),
                               ["right_wing"])
     assert changed == ["right_wing"]
-    assert _turn_deg(x[11:15], truth[k][11:15]) < 5
+    # there, or turned over (a turn of 180 deg about the span leaves a flat wing's
+    # silhouette: the turn-over is resolved after the search, by the motion, wingflip.py)
+    over = turned_about_span(truth[k], "right_wing", 180.0)
+    assert min(_turn_deg(x[11:15], truth[k][11:15]), _turn_deg(x[11:15], over[11:15])) < 5
     assert _turn_deg(x[7:11], truth[k][7:11]) < 5
+
+
+def test_a_wing_is_turned_further_than_90_deg_only_where_it_is_whole_and_fits_far_better(
+        clean):
+    rec, truth, model = clean
+    k = 5
+    targets = frame_targets(rec, k, search_px=10.0)
+
+    def correspond(z):
+        return register(model, z, rec.cameras, targets)
+
+    P = process_noise(FilterConfig(), 1.0 / rec.fps)
+    start = turned_about_span(truth[k], "right_wing", -110.0)
+    fit = update(model, start, P, correspond, FilterConfig(iterations=10, full_every=1))
+    over = turned_about_span(truth[k], "right_wing", 180.0)
+
+    def off(x):
+        return min(_turn_deg(x[11:15], truth[k][11:15]), _turn_deg(x[11:15], over[11:15]))
+
+    cfg = SpanSearchConfig()
+    found = {}
+    for name, c, cut in [("whole", cfg, {"right_wing": 0}), ("cut in one", cfg, {"right_wing": 1}),
+                         ("cut in two", cfg, {"right_wing": 2}),
+                         ("any cut", replace(cfg, far_max_views_cut=None), {"right_wing": 3}),
+                         ("no far gain", replace(cfg, far_gain=1.0), None)]:
+        x, _ = search_frame(model, fit.x, correspond, P, FilterConfig(), c, ["right_wing"],
+                            cut=cut)
+        found[name] = off(x)
+    assert found["whole"] < 5 and found["cut in one"] < 5 and found["any cut"] < 5
+    # not whole in two views: the turns of 60 deg only, which do not reach it
+    assert found["cut in two"] > 20
+    assert found["no far gain"] > 20  # a turn so far is taken only where it fits far_gain better
 
 
 def test_wings_whose_edges_fit_are_left_as_they_are(clean):

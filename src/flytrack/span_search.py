@@ -12,8 +12,10 @@ was wrong, and the search about the span").
 So in a finished track, each fitted frame is registered once more, and each wing whose
 own edges fit worse than ``ratio`` times the median of every fitted frame's wing residuals
 (the track's own level: blur, the fly's size and how unlike the model it is set it; 1:
-the worse half) is fitted three times: from where it is, and turned about its span by each
-of ``offsets_deg``, the rest of the pose held to the track's by the process noise of one
+the worse half) is fitted from where it is, and from it turned about its span by each of
+``offsets_deg`` (60 and 120 deg either way: a wing the fit left 100-140 deg off, partly
+turned over, is out of reach of a turn by 60, and a turn by 180 is the turn-over that
+wingflip.py resolves), the rest of the pose held to the track's by the process noise of one
 frame. A turned fit replaces the track's pose where its wing's edges fit ``gain`` (a
 fraction) better than the refit's, with at least half as many of them (a wing that hides
 its edges behind the body fits the few it keeps well). The wings so changed are searched
@@ -56,6 +58,7 @@ import numpy as np
 
 from .filter import FilterConfig, mean_residual_px, missed_edges_cost, process_noise, update
 from .model import WING_SIDES, WING_SLICES, FlyModel
+from .quality import views_cut
 from .recover import mean_iou, part_masks, silhouette_iou
 from .register import GROUP_INDEX, RegisterConfig, register
 from .wingbeat import wingbeat_starts
@@ -71,9 +74,14 @@ class SpanSearchConfig:
     """Options of :func:`search_span_rotations`."""
 
     enabled: bool = True
-    offsets_deg: tuple[float, ...] = (-60.0, 60.0)
+    offsets_deg: tuple[float, ...] = (-120.0, -60.0, 60.0, 120.0)
     ratio: float = 1.0
     gain: float = 0.1
+    #: a turn of more than 90 deg is taken where its wing's edges fit ``far_gain`` better
+    #: (a start so far from the fit finds a wrong minimum more often), and tried only on a
+    #: wing whole in all views but ``far_max_views_cut`` (None: every wing)
+    far_gain: float = 0.25
+    far_max_views_cut: int | None = 1
     iterations: int = 5
     #: processes fitting the frames (each frame's search is independent of the others';
     #: 0 or 1: in the caller's; the results are the same either way)
@@ -184,13 +192,16 @@ def _mark(changed: list, side: str) -> None:
 
 def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
                  fcfg: FilterConfig, cfg: SpanSearchConfig, sides,
-                 cameras=None, overlap=None, beats=None) -> tuple[np.ndarray, list[str]]:
+                 cameras=None, overlap=None, beats=None, cut=None
+                 ) -> tuple[np.ndarray, list[str]]:
     """One frame's state with the rotation about the span of each wing of ``sides``
     searched again (see the module), and, with ``cameras`` and ``overlap`` (a state's mean
     silhouette IoU), where two views only see it along their plane
     (:func:`two_view_axis`), its turn in that plane, and with ``beats`` too (wing -> its
     orientations one wingbeat before and after, wingbeat.wingbeat_starts), first its fits
-    from those; and the wings whose search changed it."""
+    from those; and the wings whose search changed it. ``cut``: part -> the views in which
+    it is not whole at x (quality.views_cut; None: whole in all), for the turns of more
+    than 90 deg."""
     fit = replace(fcfg, iterations=cfg.iterations)
     changed = []
     again = None  # the refit from x, while x is the frame's pose
@@ -235,11 +246,15 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
         base, n = part_residual_px(model, again.x, again.corr, side)
         if not n:
             continue
-        best, best_r = None, base * (1.0 - cfg.gain)
+        best, best_r = None, np.inf
         for deg in cfg.offsets_deg:
+            far = abs(deg) > 90.0
+            if far and cut is not None and cfg.far_max_views_cut is not None \
+                    and cut.get(side, 0) > cfg.far_max_views_cut:
+                continue  # seen too little to turn it so far
             cand = update(model, x, P, correspond, fit, x_start=turned_about_span(x, side, deg))
             r, m = part_residual_px(model, cand.x, cand.corr, side)
-            if m >= 0.5 * n and r < best_r:
+            if m >= 0.5 * n and r < min(best_r, base * (1.0 - (cfg.far_gain if far else cfg.gain))):
                 best, best_r = cand.x, r
         if best is not None:
             x, again = best, None
@@ -393,8 +408,9 @@ def _search_job(job):
     def overlap(z):
         return mean_iou(silhouette_iou(part_masks(model, z, cameras, targets), targets))
 
+    cut = views_cut(model, x, cameras, register_cfg.border_px)
     x, changed = search_frame(model, x, correspond, P, filter_cfg, cfg, sides, cameras,
-                              overlap, beats)
+                              overlap, beats, cut)
     measures = (frame_measures(model, x, cameras, targets, register_cfg)
                 if changed and judge else None)
     return k, x, changed, measures
