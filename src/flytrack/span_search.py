@@ -69,6 +69,10 @@ __all__ = ["SpanSearchConfig", "frame_measures", "judged_again", "part_residual_
            "two_view_axis"]
 
 
+#: a turn about the span further than this (deg) is a far one (SpanSearchConfig.far_gain)
+FAR_DEG = 90.0
+
+
 @dataclass(frozen=True)
 class SpanSearchConfig:
     """Options of :func:`search_span_rotations`."""
@@ -248,7 +252,7 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
             continue
         best, best_r = None, np.inf
         for deg in cfg.offsets_deg:
-            far = abs(deg) > 90.0
+            far = abs(deg) > FAR_DEG
             if far and cut is not None and cfg.far_max_views_cut is not None \
                     and cut.get(side, 0) > cfg.far_max_views_cut:
                 continue  # seen too little to turn it so far
@@ -408,7 +412,8 @@ def _search_job(job):
     def overlap(z):
         return mean_iou(silhouette_iou(part_masks(model, z, cameras, targets), targets))
 
-    cut = views_cut(model, x, cameras, register_cfg.border_px)
+    far = cfg.far_max_views_cut is not None and any(abs(d) > FAR_DEG for d in cfg.offsets_deg)
+    cut = views_cut(model, x, cameras, register_cfg.border_px) if far else None
     x, changed = search_frame(model, x, correspond, P, filter_cfg, cfg, sides, cameras,
                               overlap, beats, cut)
     measures = (frame_measures(model, x, cameras, targets, register_cfg)
