@@ -17,9 +17,11 @@ from flytrack.quality import (
     EVIDENCE,
     PART_STATUS_COLUMNS,
     QualityConfig,
+    cut_parts,
     flag_cut,
     judge_poses,
     part_statuses,
+    seen_too_little,
     tracking_rules,
 )
 
@@ -199,3 +201,14 @@ def test_a_part_the_border_cuts_in_two_views_is_flagged():
     assert flagged["body_status"] == ["poor_fit", "ok", "ok", "predicted"]
     assert flagged["left_wing_status"] == ["poor_fit", "poor_fit", "ok", "ok"]
     assert flagged["right_wing_status"] == ["poor_fit", "ok", "ok", "ok"]
+
+
+@given(st.lists(st.integers(0, 4), min_size=3, max_size=3), st.one_of(st.none(), st.integers(0, 3)))
+def test_a_part_is_seen_too_little_by_one_rule_frame_by_frame_and_over_a_track(counts, limit):
+    cut = dict(zip(("body", "left_wing", "right_wing"), counts, strict=True))
+    parts = seen_too_little(cut, limit)
+    # the same rule as the track's evidence is judged by
+    evidence = {f"{p}_views_cut": np.array([float(n)]) for p, n in cut.items()}
+    over = cut_parts(evidence, 1, QualityConfig(max_views_cut=limit))
+    assert parts == {p for p, v in over.items() if v[0]}
+    assert parts == (set() if limit is None else {p for p, n in cut.items() if n > limit})

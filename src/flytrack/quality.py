@@ -36,7 +36,7 @@ from .register import GROUP_INDEX
 
 __all__ = ["EVIDENCE", "PART_STATUS_COLUMNS", "QualityConfig", "cut_parts", "flag_cut",
            "frame_evidence", "frame_status", "judge_poses", "part_statuses", "state_evidence",
-           "tracking_rules", "views_cut"]
+           "seen_too_little", "tracking_rules", "views_cut"]
 
 #: the model parts each of PARTS3 is drawn with
 _DRAWN = {"body": ("body", "head"), "left_wing": ("left_wing",), "right_wing": ("right_wing",)}
@@ -217,6 +217,15 @@ def part_statuses(evidence: dict[str, np.ndarray], status: list[str],
                                                   for c in PART_STATUS_COLUMNS) else "poor_fit")
                      for i, (s, f) in enumerate(zip(status, fitted, strict=True))]
     return out
+
+
+def seen_too_little(cut: dict[str, int], max_views_cut: int | None) -> set[str]:
+    """The parts of ``cut`` (part -> views it is not whole in, :func:`views_cut`) not whole
+    in more than ``max_views_cut`` of them, seen too little to be measured (None: none);
+    :func:`cut_parts` is the same rule over a track's evidence."""
+    if max_views_cut is None:
+        return set()
+    return {p for p, n in cut.items() if n > max_views_cut}
 
 
 def cut_parts(evidence: dict[str, np.ndarray], n: int, cfg: QualityConfig

@@ -58,7 +58,7 @@ import numpy as np
 
 from .filter import FilterConfig, mean_residual_px, missed_edges_cost, process_noise, update
 from .model import WING_SIDES, WING_SLICES, FlyModel
-from .quality import views_cut
+from .quality import seen_too_little, views_cut
 from .recover import mean_iou, part_masks, silhouette_iou
 from .register import GROUP_INDEX, RegisterConfig, register
 from .wingbeat import wingbeat_starts
@@ -207,6 +207,7 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
     it is not whole at x (quality.views_cut; None: whole in all), for the turns of more
     than 90 deg."""
     fit = replace(fcfg, iterations=cfg.iterations)
+    too_little = seen_too_little(cut or {}, cfg.far_max_views_cut)  # not turned so far
     changed = []
     again = None  # the refit from x, while x is the frame's pose
     again_o = None  # its overlap, once measured
@@ -253,9 +254,8 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
         best, best_r = None, np.inf
         for deg in cfg.offsets_deg:
             far = abs(deg) > FAR_DEG
-            if far and cut is not None and cfg.far_max_views_cut is not None \
-                    and cut.get(side, 0) > cfg.far_max_views_cut:
-                continue  # seen too little to turn it so far
+            if far and side in too_little:
+                continue
             cand = update(model, x, P, correspond, fit, x_start=turned_about_span(x, side, deg))
             r, m = part_residual_px(model, cand.x, cand.corr, side)
             if m >= 0.5 * n and r < min(best_r, base * (1.0 - (cfg.far_gain if far else cfg.gain))):

@@ -36,6 +36,7 @@ from .quality import (
     frame_evidence,
     frame_status,
     part_statuses,
+    seen_too_little,
     state_evidence,
     tracking_rules,
     views_cut,
@@ -452,7 +453,7 @@ def _seen_too_little(model, x: np.ndarray, cams, cfg: TrackConfig) -> bool:
     if cfg.hold_body_views_cut is None:
         return False
     cut = views_cut(model, x, cams, cfg.register.border_px)
-    return max(cut.values()) > cfg.hold_body_views_cut
+    return bool(seen_too_little(cut, cfg.hold_body_views_cut))
 
 
 def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine, cfg):
