@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -13,6 +13,7 @@ from flytrack.model import (
     PARTS,
     FlyModel,
     FlyShape,
+    align_state,
     identity_state,
     make_state,
     normalize_state,
@@ -120,6 +121,29 @@ def test_landmarks_at_identity():
     assert np.allclose(lm["right_hinge"], s.hinge)
     assert lm["right_tip"][1] == pytest.approx(s.hinge[1] + s.wing_length)
     assert lm["left_tip"][1] == pytest.approx(-s.hinge[1] - s.wing_length)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from([(15,), (2, 15), (31, 15), (3, 4, 15)]))
+def test_normalize_and_align_state_are_each_quaternion_on_its_own(seed, shape):
+    """The three quaternions of every state, normalised and sign-aligned at once, are each
+    one's own normalisation and sign choice, to the bit (NaN where a quaternion is 0)."""
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=shape) * rng.choice([1e-3, 1.0, 1e3])
+    p[..., 7:11] *= rng.random() < 0.2  # a wing quaternion of zeros now and then
+    ref = rng.normal(size=shape if rng.random() < 0.5 else (15,))
+    want_n, want_a = p.copy(), p.copy()
+    for s in (slice(3, 7), slice(7, 11), slice(11, 15)):
+        q = p[..., s]
+        with np.errstate(invalid="ignore"):
+            want_n[..., s] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        dot = np.sum(q * ref[..., s], axis=-1, keepdims=True)
+        want_a[..., s] = np.where(dot < 0, -q, q)
+    with np.errstate(invalid="ignore"):
+        got_n = normalize_state(p)
+    assert np.array_equal(got_n, want_n, equal_nan=True)
+    assert np.array_equal(align_state(p, ref), want_a)
+    assert np.array_equal(p[..., :3], got_n[..., :3])
 
 
 def test_normalize_state_gives_unit_quaternions_with_the_same_rotation():

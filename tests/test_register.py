@@ -9,10 +9,12 @@ from hypothesis import strategies as st
 from scipy.ndimage import map_coordinates
 from scipy.spatial.transform import Rotation
 
+from flytrack.camera import Camera, mm_per_px_at
 from flytrack.constraints import _roll_step
 from flytrack.kernels import gate, occluding_points, pluecker_rays, search_edges
 from flytrack.model import FlyModel, normalize_state
 from flytrack.register import FrameTargets, _atlas, _Target
+from flytrack.render import bounding_box, fill_parts, fill_projected
 from flytrack.synth import make_rig
 
 
@@ -221,3 +223,55 @@ def test_compiled_residuals_are_the_kinematic_chain_and_eq14(seed):
     poses[:, 3:] = Rotation.random(21, random_state=seed).as_quat().reshape(7, 12)
     want = point_ray_residual(world_points(model, poses, group, local), n[None], m[None])
     np.testing.assert_allclose(residuals(model, poses, corr), want, atol=1e-12)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000))
+def test_a_groups_parts_drawn_in_one_call_are_each_part_drawn_alone(seed):
+    """fill_parts (registration's one call per part group) draws exactly what drawing each
+    part's projected rings with fill_projected does, the box's origin anywhere."""
+    rng = np.random.default_rng(seed)
+    origin = rng.integers(-50, 300, 2)
+    layout = [((int(rng.integers(2, 8)), int(rng.integers(3, 10))), False),
+              ((1, int(rng.integers(3, 20))), True), ((int(rng.integers(2, 5)), 6), False)]
+    parts = [origin + rng.uniform(-5, 60, shape + (2,)) for shape, _ in layout]
+    one = np.zeros((70, 80), np.uint8)
+    fill_parts(np.concatenate([p.reshape(-1, 2) for p in parts]), one, origin, layout)
+    each = np.zeros_like(one)
+    box = (int(origin[0]), int(origin[1]), int(origin[0]) + 80, int(origin[1]) + 70)
+    for p, (_, closed) in zip(parts, layout, strict=True):
+        fill_projected(p, each, box, closed_outline=closed)
+    assert one.any()
+    assert np.array_equal(one, each)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000))
+def test_pixel_sizes_of_several_cameras_at_once_are_each_cameras_own(seed):
+    rng = np.random.default_rng(seed)
+    cams = make_rig(rng, 3, 512)
+    cam = rng.integers(0, 3, 40)
+    px = rng.uniform(0, 512, (40, 2))
+    depth = rng.uniform(50, 300, 40)
+    got = mm_per_px_at(np.array([c.K for c in cams])[cam], px, depth)
+    want = np.array([cams[c].mm_per_px_at(px[i], depth[i]) for i, c in enumerate(cam)])
+    assert np.array_equal(got, want)
+
+
+@given(st.lists(st.tuples(st.floats(-1e4, 1e4), st.floats(-1e4, 1e4)), max_size=8),
+       st.lists(st.sampled_from([np.nan, np.inf, -np.inf]), max_size=3),
+       st.integers(0, 4))
+def test_a_bounding_box_is_that_of_the_finite_pixels_clipped_to_the_image(pts, bad, pad):
+    cam = Camera(np.diag([1000.0, 1000.0, 1.0]), np.eye(3), np.array([0.0, 0.0, 100.0]), 640,
+                 480)  # (not square: width and height kept apart)
+    p = np.array(pts + [(b, 1.0) for b in bad], float).reshape(-1, 2)
+    fin = p[np.all(np.isfinite(p), axis=1)]
+    got = bounding_box(p, cam, pad=pad)
+    if not len(fin):
+        assert got == (0, 0, 0, 0)
+        return
+    want = (np.floor(fin.min(axis=0)) - pad, np.ceil(fin.max(axis=0)) + pad + 1)
+    size = np.array([cam.width, cam.height])
+    lo, hi = np.clip(want[0], 0, size), np.clip(want[1], 0, size)
+    assert got == (int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1]))
+    assert all(type(v) is int for v in got)

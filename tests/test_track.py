@@ -178,6 +178,11 @@ def test_a_database_played_backwards_predicts_motion_run_backwards():
         errs.append((wing_turn_deg(pred_b, nxt), wing_turn_deg(db.predict(hist)[0], nxt)))
     assert all(b < 0.5 for b, _ in errs)
     assert sum(f for _, f in errs) > 3 * sum(b for b, _ in errs)
+    # made once, and handed out reset: a pass that used it leaves nothing to the next
+    back.match(rev[100 - db.m:100])
+    assert back._near is not None
+    again = db.reversed()
+    assert again is back and again._near is None and again._calls == 0
 
 
 def test_default_database_loads_and_predicts():

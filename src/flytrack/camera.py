@@ -21,6 +21,7 @@ from .errors import CalibrationError, InputError
 
 __all__ = [
     "Camera",
+    "mm_per_px_at",
     "camera_from_projection",
     "dlt_from_projection",
     "estimate_projection",
@@ -153,14 +154,7 @@ class Camera:
     def mm_per_px_at(self, ideal_px: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """:meth:`mm_per_px` of points given by their ideal (undistorted) pixels (..., 2)
         and depths (...)."""
-        K = self.K
-        a = ideal_px[..., 0] - K[0, 2]
-        b = ideal_px[..., 1] - K[1, 2]
-        fx, sk, fy = K[0, 0], K[0, 1], K[1, 1]
-        j11 = fx * fx + sk * sk + a * a
-        j12 = sk * fy + a * b
-        j22 = fy * fy + b * b
-        return depth / (j11 * j22 - j12 * j12) ** 0.25
+        return mm_per_px_at(self.K, ideal_px, depth)
 
     @property
     def mirrored(self) -> bool:
@@ -283,6 +277,19 @@ class Camera:
             f"Camera(name={self.name!r}, {self.width}x{self.height}, "
             f"f=({self.K[0, 0]:.1f}, {self.K[1, 1]:.1f}), C=({c[0]:.2f}, {c[1]:.2f}, {c[2]:.2f}))"
         )
+
+
+def mm_per_px_at(K: np.ndarray, ideal_px: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """:meth:`Camera.mm_per_px_at` of points (..., 2) and depths (...) for intrinsic matrices
+    ``K`` (3, 3), or one per point (..., 3, 3): points of several cameras in one call."""
+    K = np.asarray(K, dtype=float)
+    a = ideal_px[..., 0] - K[..., 0, 2]
+    b = ideal_px[..., 1] - K[..., 1, 2]
+    fx, sk, fy = K[..., 0, 0], K[..., 0, 1], K[..., 1, 1]
+    j11 = fx * fx + sk * sk + a * a
+    j12 = sk * fy + a * b
+    j22 = fy * fy + b * b
+    return depth / (j11 * j22 - j12 * j12) ** 0.25
 
 
 # -- Pluecker lines ----------------------------------------------------------------------------

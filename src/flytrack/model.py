@@ -85,9 +85,8 @@ def normalize_state(p) -> np.ndarray:
     the same side as their mean; see :func:`align_state`.
     """
     p = check_state(p).copy()
-    for s in QUAT_SLICES:
-        q = p[..., s]
-        p[..., s] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = p[..., 3:].reshape(p.shape[:-1] + (3, 4))  # the three quaternions, a view of p
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
     return p
 
 
@@ -95,9 +94,9 @@ def align_state(p, ref) -> np.ndarray:
     """``p`` with each quaternion's sign chosen to lie on ``ref``'s side (dot >= 0)."""
     p = check_state(p).copy()
     ref = check_state(ref, "reference pose")
-    for s in QUAT_SLICES:
-        dot = np.sum(p[..., s] * ref[..., s], axis=-1, keepdims=True)
-        p[..., s] = np.where(dot < 0, -p[..., s], p[..., s])
+    q = p[..., 3:].reshape(p.shape[:-1] + (3, 4))  # the three quaternions, a view of p
+    dot = np.sum(q * ref[..., 3:].reshape(ref.shape[:-1] + (3, 4)), axis=-1, keepdims=True)
+    np.negative(q, out=q, where=dot < 0)
     return p
 
 

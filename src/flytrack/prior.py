@@ -118,6 +118,7 @@ class MotionDatabase:
         self.min_motion = min_motion
         self._near: float | None = None
         self._calls = 0
+        self._reversed: MotionDatabase | None = None  # made when first asked for
         if scales is None:
             scales = np.geomspace(0.4, 2.5, int(np.log(2.5 / 0.4) / np.log(1.05)) + 1)
         self.scales = np.asarray(scales, dtype=float)
@@ -152,10 +153,22 @@ class MotionDatabase:
     def reversed(self) -> MotionDatabase:
         """The same database played backwards in time, with the same options: the prior of
         a pass that tracks a recording from its end (a wing's motion run backwards, its
-        turn at each reversal before and after swapped, is what that pass sees)."""
-        return MotionDatabase([q[::-1] for q in self._pieces], scales=self.scales, m=self.m,
-                              max_cost=self.max_cost, body_from_database=self.body_from_database,
-                              min_motion=self.min_motion, match_on=self.match_on)
+        turn at each reversal before and after swapped, is what that pass sees). Made once
+        per database and reset (:meth:`reset`) each time it is asked for: every backward
+        pass starts from the same database."""
+        rev = self._reversed
+        if rev is None:
+            rev = MotionDatabase([q[::-1] for q in self._pieces], scales=self.scales, m=self.m,
+                                 max_cost=self.max_cost,
+                                 body_from_database=self.body_from_database,
+                                 min_motion=self.min_motion, match_on=self.match_on)
+            self._reversed = rev
+        rev.reset()
+        return rev
+
+    def __getstate__(self) -> dict:
+        # (sent to a batch worker without its reversed copy, which it makes when asked)
+        return {**self.__dict__, "_reversed": None}
 
     def __len__(self) -> int:
         return self.n_sequences

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .camera import Camera
+from .camera import Camera, mm_per_px_at
 from .kernels import (
     gate,
     occluding_points_blocks,
@@ -32,7 +32,7 @@ from .kernels import (
     search_edges,
 )
 from .model import FlyModel, rotation_matrices
-from .render import fill_projected
+from .render import fill_parts
 from .segment import Segmentation
 
 __all__ = ["GROUPS", "Correspondences", "RegisterConfig", "frame_targets", "register", "research",
@@ -140,10 +140,25 @@ class _PoseGeometry:
     rings: dict  # part -> (n_u, n_v, 3)
 
 
+def _group_points(model: FlyModel) -> dict:
+    """Each group's model points (P, 3) in its own frame (made once per model)."""
+    found = _GROUP_POINTS.get(id(model))
+    if found is None or found[0] is not model:
+        if len(_GROUP_POINTS) > 64:  # models come and go (a shape fit makes many)
+            _GROUP_POINTS.clear()
+        local = {"body": np.vstack([model.parts[p].points for p in GROUPS["body"]]),
+                 "left_wing": model.parts["left_wing"].points[:-1],  # the outline, not its centre
+                 "right_wing": model.parts["right_wing"].points[:-1]}
+        found = _GROUP_POINTS[id(model)] = (model, local)
+    return found[1]
+
+
+#: id(model) -> (model, its group points): :func:`_group_points`'
+_GROUP_POINTS: dict = {}
+
+
 def _pose_geometry(model: FlyModel, pose: np.ndarray) -> _PoseGeometry:
-    local = {"body": np.vstack([model.parts[p].points for p in GROUPS["body"]]),
-             "left_wing": model.parts["left_wing"].points[:-1],  # the outline, not its centre
-             "right_wing": model.parts["right_wing"].points[:-1]}
+    local = _group_points(model)
     world = {"body": model.transform(pose, "body", local["body"]),
              "left_wing": model.transform(pose, "left_wing", local["left_wing"]),
              "right_wing": model.transform(pose, "right_wing", local["right_wing"])}
@@ -276,17 +291,34 @@ def _match(cands: _Candidates | None, cameras: list[Camera], targets,
     start, nrm, off = cands.start[idx], cands.normal[idx], offset[idx]
     edge = start + off[:, None] * nrm
     ideal = edge.copy()
-    mm = np.empty(len(idx))
-    for c in np.unique(cam):
+    for c in np.flatnonzero([bool(c.dist) for c in cameras]):
         sel = cam == c
-        if cameras[c].dist:
+        if sel.any():
             ideal[sel] = cameras[c].undistort(edge[sel])
-        mm[sel] = cameras[c].mm_per_px_at(ideal[sel], cands.depth[idx][sel])
+    mm = mm_per_px_at(np.array([c.K for c in cameras])[cam], ideal, cands.depth[idx])
     back = np.array([c.back_projection for c in cameras])
     n, m = pluecker_rays(ideal, cam, back, np.array([c.center for c in cameras]))
     return Correspondences(group=cands.group[idx], local=cands.local[idx], n=n, m=m,
                            camera=cam, mm_per_px=mm, offset_px=off, model_px=start,
                            edge_px=edge, normal_px=nrm)
+
+
+def _group_layout(model: FlyModel, groups: tuple[str, ...]) -> list:
+    """Per group of ``groups``, its parts' ring shapes, point counts and whether each is a
+    closed outline, in the order :func:`_pose_geometry` stacks their points (made once per
+    model and groups)."""
+    key = (id(model), groups)
+    found = _LAYOUTS.get(key)
+    if found is None or found[0] is not model:
+        layout = [[(model.parts[p].rings.shape[:2], model.parts[p].closed_outline)
+                   for p in GROUPS[g]] for g in groups]
+        found = (model, layout)
+        _LAYOUTS[key] = found
+    return found[1]
+
+
+#: (id(model), groups) -> (model, layout): _group_layout's, kept while few models are in use
+_LAYOUTS: dict = {}
 
 
 def _rendered_candidates(model: FlyModel, geo: _PoseGeometry, cameras: list[Camera], targets,
@@ -299,6 +331,9 @@ def _rendered_candidates(model: FlyModel, geo: _PoseGeometry, cameras: list[Came
     world = np.concatenate([geo.world[g] for g in groups])
     sizes = [len(geo.local[g]) for g in groups]
     first = np.r_[0, np.cumsum(sizes)]
+    layout = _group_layout(model, tuple(groups))
+    if len(_LAYOUTS) > 64:  # models come and go (a shape fit makes many): not kept for ever
+        _LAYOUTS.clear()
     pxs, depths, contours, signs, owner, point_start, point_count, boxes, block = (
         [] for _ in range(9))
     for c, (cam, tgt) in enumerate(zip(cameras, targets, strict=True)):
@@ -309,24 +344,20 @@ def _rendered_candidates(model: FlyModel, geo: _PoseGeometry, cameras: list[Came
         base = sum(len(p) for p in pxs)
         pxs.append(px)
         depths.append(Xc[:, 2])
-        for gi, g in enumerate(groups):
-            sl = slice(first[gi], first[gi + 1])
-            if np.any(Xc[sl, 2] <= 0):
+        # every group's nearest depth and pixel bounds at once (NaN as the loop's own)
+        near = np.minimum.reduceat(Xc[:, 2], first[:-1])
+        los = np.floor(np.minimum.reduceat(px, first[:-1], axis=0)).astype(int) - 3
+        his = np.ceil(np.maximum.reduceat(px, first[:-1], axis=0)).astype(int) + 4
+        for gi in range(len(groups)):
+            z = near[gi]  # (a NaN depth is not behind the camera: any other of the group may be)
+            if z <= 0 or (z != z and np.any(Xc[first[gi]:first[gi + 1], 2] <= 0)):
                 continue
-            lo = np.floor(px[sl].min(axis=0)).astype(int) - 3
-            hi = np.ceil(px[sl].max(axis=0)).astype(int) + 4
+            lo, hi = los[gi], his[gi]
             w, h = hi - lo
             if w <= 0 or h <= 0 or w * h > 4 * cam.width * cam.height:
                 continue
             sil = np.zeros((h, w), np.uint8)
-            at = first[gi]
-            for p in GROUPS[g]:  # the group's points are its parts' rings, one after another
-                shape = geo.rings[p].shape[:2]
-                n = shape[0] * shape[1]
-                fill_projected(px[at:at + n].reshape(shape + (2,)), sil,
-                               (lo[0], lo[1], hi[0], hi[1]),
-                               closed_outline=model.parts[p].closed_outline)
-                at += n
+            fill_parts(px[first[gi]:first[gi + 1]], sil, lo, layout[gi])
             found, _ = cv2.findContours(sil, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
             found = [f[:, 0, :] for f in found if len(f) >= 4]
             if not found:

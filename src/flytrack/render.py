@@ -10,13 +10,15 @@ is a planar simple polygon, filled with ``cv2.fillPoly``. Coordinates are sub-pi
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
 from .camera import Camera
 from .kernels import slab_hulls
 
-__all__ = ["bounding_box", "fill_projected", "render_rings"]
+__all__ = ["bounding_box", "fill_parts", "fill_projected", "render_rings"]
 
 _SHIFT = 4
 _SCALE = float(1 << _SHIFT)
@@ -29,14 +31,19 @@ def _fixed(points_px: np.ndarray, offset: np.ndarray) -> np.ndarray:
 def bounding_box(pixels: np.ndarray, camera: Camera, pad: int = 3) -> tuple[int, int, int, int]:
     """Integer box ``(x0, y0, x1, y1)`` (exclusive end) around pixels (..., 2), in the image."""
     p = pixels.reshape(-1, 2)
-    p = p[np.all(np.isfinite(p), axis=1)]
     if len(p) == 0:
         return 0, 0, 0, 0
-    x0 = int(np.clip(np.floor(p[:, 0].min()) - pad, 0, camera.width))
-    y0 = int(np.clip(np.floor(p[:, 1].min()) - pad, 0, camera.height))
-    x1 = int(np.clip(np.ceil(p[:, 0].max()) + pad + 1, 0, camera.width))
-    y1 = int(np.clip(np.ceil(p[:, 1].max()) + pad + 1, 0, camera.height))
-    return x0, y0, x1, y1
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):  # (NaN or inf among them)
+        p = p[np.all(np.isfinite(p), axis=1)]
+        if len(p) == 0:
+            return 0, 0, 0, 0
+        lo, hi = p.min(axis=0), p.max(axis=0)
+    w, h = camera.width, camera.height
+    return (int(min(max(math.floor(lo[0]) - pad, 0), w)),
+            int(min(max(math.floor(lo[1]) - pad, 0), h)),
+            int(min(max(math.ceil(hi[0]) + pad + 1, 0), w)),
+            int(min(max(math.ceil(hi[1]) + pad + 1, 0), h)))
 
 
 def render_rings(rings_world: np.ndarray, camera: Camera, out: np.ndarray, *,
@@ -73,6 +80,19 @@ def fill_projected(rings_px: np.ndarray, out: np.ndarray, box: tuple[int, int, i
     camera: what registration and the shape fit, which have projected the points, draw."""
     _fill(out, _fixed(rings_px, np.array(box[:2], dtype=float)), closed_outline,
           cv2.LINE_AA if antialias else cv2.LINE_8)
+
+
+def fill_parts(points_px: np.ndarray, out: np.ndarray, origin, layout) -> None:
+    """:func:`fill_projected` (not anti-aliased) of several parts' projected rings, stacked
+    one part after another in ``points_px`` (P, 2): each of ``layout``'s ``((n_u, n_v),
+    closed_outline)`` in turn, into ``out`` whose first pixel is the image's ``origin``
+    (x, y). What registration draws of a part group, in one call."""
+    fixed = _fixed(points_px, np.asarray(origin, dtype=float))
+    at = 0
+    for shape, closed in layout:
+        n = shape[0] * shape[1]
+        _fill(out, fixed[at:at + n].reshape(tuple(shape) + (2,)), closed, cv2.LINE_8)
+        at += n
 
 
 def _fill(out: np.ndarray, fixed: np.ndarray, closed_outline: bool, line: int) -> None:

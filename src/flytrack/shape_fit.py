@@ -85,12 +85,13 @@ def _target_boxes(targets) -> list:
 
 
 def _view_ious(model: FlyModel, pose: np.ndarray, cameras, targets, parts, against: str,
-               boxes: list) -> list[float]:
+               boxes: list, cache: dict | None = None) -> list[float]:
     """Per view with a target and a mask, the soft IoU of the model's ``parts`` (anti-aliased
     coverage) at ``pose`` and the target's ``against`` mask (``body``, ``fg``, or
     ``appendage``: the foreground and the model's coverage both off the image's body),
     compared over the box holding both (``boxes``: :func:`_mask_boxes`, or
-    :func:`_target_boxes`)."""
+    :func:`_target_boxes`). ``cache``, a dict, keeps what the comparison needs of each
+    target and box from call to call (a search over shapes at the same frames)."""
     vals = []
     rings = [model.world_rings(pose, p) for p in parts]  # the same in every view
     sizes = np.cumsum([r.shape[0] * r.shape[1] for r in rings])[:-1]
@@ -100,7 +101,8 @@ def _view_ious(model: FlyModel, pose: np.ndarray, cameras, targets, parts, again
             continue
         Xc = cam.to_camera(points)
         px = cam.project_camera(Xc)
-        front = [bool(np.all(d > 0)) for d in np.split(Xc[:, 2], sizes)]
+        # each part wholly in front of the camera (a NaN depth is not)
+        front = (np.minimum.reduceat(Xc[:, 2], np.r_[0, sizes]) > 0).tolist()
         bx = bounding_box(px, cam, pad=2) if any(front) else (0, 0, 0, 0)
         X0, Y0, X1, Y1 = t.box
         if bx[2] <= bx[0]:  # nothing of the model in the image: the mask's box alone
@@ -115,9 +117,15 @@ def _view_ious(model: FlyModel, pose: np.ndarray, cameras, targets, parts, again
                                antialias=True)
         crop = (slice(y0 - Y0, y1 - Y0), slice(x0 - X0, x1 - X0))
         if against == "appendage":  # both off the image's body
-            off_body = 1.0 - t.body[crop]
-            a = sil.astype(np.float32) * (off_body / 255.0)
-            m = t.fg[crop] * off_body
+            key = (id(t), x0, y0, x1, y1)
+            found = None if cache is None else cache.get(key)
+            if found is None or found[0] is not t:
+                off_body = 1.0 - t.body[crop]
+                found = (t, off_body / 255.0, t.fg[crop] * off_body)
+                if cache is not None:
+                    cache[key] = found
+            a = sil.astype(np.float32) * found[1]
+            m = found[2]
         else:
             a = sil.astype(np.float32) / 255.0
             m = getattr(t, against)[crop]
@@ -250,16 +258,17 @@ def wing_profile(shape: FlyShape, c1: float, c2: float) -> FlyShape:
 
 
 def wing_iou(shape: FlyShape, poses, cameras, frames_targets, *, n_wing: int = 32,
-             mask_boxes: list | None = None) -> float:
+             mask_boxes: list | None = None, cache: dict | None = None) -> float:
     """Mean soft IoU, over frames and views, of both wings' silhouettes and the appendage
     pixels, both off the image's body (a wing over the body does not show): how well the
     wings' outline explains the wing pixels at the given poses, compared over each view's
-    whole target box (``mask_boxes``: per frame, :func:`_target_boxes`)."""
+    whole target box (``mask_boxes``: per frame, :func:`_target_boxes`; ``cache``: as
+    :func:`_view_ious`'s)."""
     model = FlyModel(shape, n_u=4, n_v=4, n_wing=n_wing, wings=True)
     boxes = mask_boxes or [_target_boxes(t) for t in frames_targets]
     vals = [v for pose, targets, b in zip(poses, frames_targets, boxes, strict=True)
             for v in _view_ious(model, pose, cameras, targets, ("left_wing", "right_wing"),
-                                "appendage", b)]
+                                "appendage", b, cache)]
     return float(np.mean(vals)) if vals else float("nan")
 
 
@@ -271,13 +280,14 @@ def fit_wing_profile(shape: FlyShape, poses, cameras, frames_targets, *,
     span trades against it); over many wingbeat phases and views it is not."""
     count = [0]
     boxes = [_target_boxes(t) for t in frames_targets]  # the same at every call
+    cache = {}  # and the targets' masks off the body
 
     def cost(c):
         count[0] += 1
         if np.any(np.abs(c) > bound):
             return 1.0
         v = wing_iou(wing_profile(shape, *c), poses, cameras, frames_targets,
-                     mask_boxes=boxes)
+                     mask_boxes=boxes, cache=cache)
         return 1.0 - v if np.isfinite(v) else 1.0
 
     before = 1.0 - cost(np.zeros(2))
