@@ -84,7 +84,7 @@ class SpanSearchConfig:
     #: a turn of more than 90 deg is taken where its wing's edges fit ``far_gain`` better
     #: (a start so far from the fit finds a wrong minimum more often), and tried only on a
     #: wing whole in all views but ``far_max_views_cut`` (None: every wing)
-    far_gain: float = 0.25
+    far_gain: float = 0.2
     far_max_views_cut: int | None = 1
     iterations: int = 5
     #: processes fitting the frames (each frame's search is independent of the others';
