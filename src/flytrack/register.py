@@ -140,21 +140,30 @@ class _PoseGeometry:
     rings: dict  # part -> (n_u, n_v, 3)
 
 
+def _per_model(model: FlyModel, what, make):
+    """What registration makes once per model (``make()``, kept on the model under ``what``,
+    as the roll constraint keeps its moments there)."""
+    cache = model.__dict__.setdefault("_registration", {})
+    found = cache.get(what)
+    if found is None:
+        found = cache[what] = make()
+    return found
+
+
 def _group_points(model: FlyModel) -> dict:
-    """Each group's model points (P, 3) in its own frame (made once per model)."""
-    found = _GROUP_POINTS.get(id(model))
-    if found is None or found[0] is not model:
-        if len(_GROUP_POINTS) > 64:  # models come and go (a shape fit makes many)
-            _GROUP_POINTS.clear()
-        local = {"body": np.vstack([model.parts[p].points for p in GROUPS["body"]]),
-                 "left_wing": model.parts["left_wing"].points[:-1],  # the outline, not its centre
-                 "right_wing": model.parts["right_wing"].points[:-1]}
-        found = _GROUP_POINTS[id(model)] = (model, local)
-    return found[1]
+    """Each group's model points (P, 3) in its own frame."""
+    return _per_model(model, "points", lambda: {
+        "body": np.vstack([model.parts[p].points for p in GROUPS["body"]]),
+        "left_wing": model.parts["left_wing"].points[:-1],  # the outline, not its centre
+        "right_wing": model.parts["right_wing"].points[:-1]})
 
 
-#: id(model) -> (model, its group points): :func:`_group_points`'
-_GROUP_POINTS: dict = {}
+def _group_layout(model: FlyModel, groups: tuple[str, ...]) -> list:
+    """Per group of ``groups``, each of its parts' ring shape ``(n_u, n_v)`` and whether it
+    is a closed outline, in the order :func:`_pose_geometry` stacks their points."""
+    return _per_model(model, ("layout", groups), lambda: [
+        [(model.parts[p].rings.shape[:2], model.parts[p].closed_outline) for p in GROUPS[g]]
+        for g in groups])
 
 
 def _pose_geometry(model: FlyModel, pose: np.ndarray) -> _PoseGeometry:
@@ -303,24 +312,6 @@ def _match(cands: _Candidates | None, cameras: list[Camera], targets,
                            edge_px=edge, normal_px=nrm)
 
 
-def _group_layout(model: FlyModel, groups: tuple[str, ...]) -> list:
-    """Per group of ``groups``, its parts' ring shapes, point counts and whether each is a
-    closed outline, in the order :func:`_pose_geometry` stacks their points (made once per
-    model and groups)."""
-    key = (id(model), groups)
-    found = _LAYOUTS.get(key)
-    if found is None or found[0] is not model:
-        layout = [[(model.parts[p].rings.shape[:2], model.parts[p].closed_outline)
-                   for p in GROUPS[g]] for g in groups]
-        found = (model, layout)
-        _LAYOUTS[key] = found
-    return found[1]
-
-
-#: (id(model), groups) -> (model, layout): _group_layout's, kept while few models are in use
-_LAYOUTS: dict = {}
-
-
 def _rendered_candidates(model: FlyModel, geo: _PoseGeometry, cameras: list[Camera], targets,
                          groups: list[str], cfg: RegisterConfig) -> _Candidates | None:
     """The model points of each part group on its occluding contour in each view, with the
@@ -332,8 +323,6 @@ def _rendered_candidates(model: FlyModel, geo: _PoseGeometry, cameras: list[Came
     sizes = [len(geo.local[g]) for g in groups]
     first = np.r_[0, np.cumsum(sizes)]
     layout = _group_layout(model, tuple(groups))
-    if len(_LAYOUTS) > 64:  # models come and go (a shape fit makes many): not kept for ever
-        _LAYOUTS.clear()
     pxs, depths, contours, signs, owner, point_start, point_count, boxes, block = (
         [] for _ in range(9))
     for c, (cam, tgt) in enumerate(zip(cameras, targets, strict=True)):
