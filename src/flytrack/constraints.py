@@ -76,18 +76,18 @@ def roll_symmetry(p, model: FlyModel, *, min_projection: float = 0.2,
 def _wing_moments(model: FlyModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per wing (left, right): the hinge T_bw (2, 3), ``C = sum_p X_p X_p^T`` (2, 3, 3) and
     ``s = sum_p X_p`` (2, 3) of a dozen outline points X_p (wing frame): all A6 needs of
-    the points (cached on the model)."""
-    cached = getattr(model, "_roll_moments", None)
-    if cached is None:
+    the points (made once per model)."""
+
+    def make():
         hinges, moments, sums = [], [], []
         for side in ("left_wing", "right_wing"):
             X = model.parts[side].points[::8]  # a dozen outline points fix a rotation
             hinges.append(np.asarray(model.hinges[side], float))
             moments.append(X.T @ X)
             sums.append(X.sum(axis=0))
-        cached = (np.array(hinges), np.array(moments), np.array(sums))
-        object.__setattr__(model, "_roll_moments", cached)
-    return cached
+        return np.array(hinges), np.array(moments), np.array(sums)
+
+    return model.derived("roll moments", make)
 
 
 def _roll_step(P: np.ndarray, model: FlyModel, min_projection: float,

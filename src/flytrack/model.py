@@ -461,6 +461,14 @@ class FlyModel:
         idx = np.concatenate([np.full(len(q), i) for i, q in enumerate(pts)])
         return np.vstack(pts), idx
 
+    def derived(self, what, make):
+        """``make()``, made once per model and kept under ``what``: what registration and
+        the constraints derive from the model's fixed geometry, asked for every frame."""
+        cache = self.__dict__.setdefault("_derived", {})
+        if what not in cache:
+            cache[what] = make()
+        return cache[what]
+
     def transform(self, pose, part: str, points_local: np.ndarray) -> np.ndarray:
         """Map part-frame points (P, 3) to world points (..., P, 3) for poses (..., 15).
 

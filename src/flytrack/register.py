@@ -140,19 +140,9 @@ class _PoseGeometry:
     rings: dict  # part -> (n_u, n_v, 3)
 
 
-def _per_model(model: FlyModel, what, make):
-    """What registration makes once per model (``make()``, kept on the model under ``what``,
-    as the roll constraint keeps its moments there)."""
-    cache = model.__dict__.setdefault("_registration", {})
-    found = cache.get(what)
-    if found is None:
-        found = cache[what] = make()
-    return found
-
-
 def _group_points(model: FlyModel) -> dict:
     """Each group's model points (P, 3) in its own frame."""
-    return _per_model(model, "points", lambda: {
+    return model.derived("group points", lambda: {
         "body": np.vstack([model.parts[p].points for p in GROUPS["body"]]),
         "left_wing": model.parts["left_wing"].points[:-1],  # the outline, not its centre
         "right_wing": model.parts["right_wing"].points[:-1]})
@@ -161,7 +151,7 @@ def _group_points(model: FlyModel) -> dict:
 def _group_layout(model: FlyModel, groups: tuple[str, ...]) -> list:
     """Per group of ``groups``, each of its parts' ring shape ``(n_u, n_v)`` and whether it
     is a closed outline, in the order :func:`_pose_geometry` stacks their points."""
-    return _per_model(model, ("layout", groups), lambda: [
+    return model.derived(("group layout", groups), lambda: [
         [(model.parts[p].rings.shape[:2], model.parts[p].closed_outline) for p in GROUPS[g]]
         for g in groups])
 
@@ -333,13 +323,12 @@ def _rendered_candidates(model: FlyModel, geo: _PoseGeometry, cameras: list[Came
         base = sum(len(p) for p in pxs)
         pxs.append(px)
         depths.append(Xc[:, 2])
-        # every group's nearest depth and pixel bounds at once (NaN as the loop's own)
-        near = np.minimum.reduceat(Xc[:, 2], first[:-1])
+        # every group's nearest depth (NaNs left out) and pixel bounds at once
+        near = np.fmin.reduceat(Xc[:, 2], first[:-1])
         los = np.floor(np.minimum.reduceat(px, first[:-1], axis=0)).astype(int) - 3
         his = np.ceil(np.maximum.reduceat(px, first[:-1], axis=0)).astype(int) + 4
         for gi in range(len(groups)):
-            z = near[gi]  # (a NaN depth is not behind the camera: any other of the group may be)
-            if z <= 0 or (z != z and np.any(Xc[first[gi]:first[gi + 1], 2] <= 0)):
+            if near[gi] <= 0:  # some of it behind the camera
                 continue
             lo, hi = los[gi], his[gi]
             w, h = hi - lo
