@@ -3,6 +3,9 @@
 Run: python benchmarks/real_flights.py FLIGHTS [--seeds 1 2] [--init clicks auto]
                                               [--flights exp099 ...] [--views 0,1]
                                               [--prior default|others]
+                                              [--one-way] [--no-span-search]
+                                              [--noise 0.03] [--shutter-us 150]
+                                              [--no-legs] [--no-defocus]
 
 FLIGHTS is a folder of real flights, one sub-folder each with ``motion.csv`` (the columns
 of pose.csv, in flytrack's conventions) and ``calibration.csv`` (DLT, 11 rows, one column
@@ -23,7 +26,11 @@ the statuses, and the model/foreground overlap (IoU, mean over views and frames)
 ``--views 0,1`` keeps only those cameras (two-camera rigs). ``--prior others`` predicts
 with a database of real motion instead of the shipped one (the generator's): each flight
 is tracked with the other flights of FLIGHTS as its database (leave one out), as a lab
-passes its own digitized flights with ``flytrack track --prior``.
+passes its own digitized flights with ``flytrack track --prior``. ``--one-way`` and
+``--no-span-search`` track as ``flytrack track`` does with those options (faster, and
+how much less accurate). ``--noise``, ``--shutter-us``, ``--no-legs`` and ``--no-defocus``
+draw the same flights with another image model (the image noise, the exposure that blurs
+the moving wings, the legs, the defocus): how much the result depends on the images.
 
 The original MATLAB tracker, on the real videos of these flights, agreed with manual
 digitizing to about 5 deg (body axis, wing span) and 8 deg (wing leading edge), median.
@@ -35,6 +42,7 @@ import argparse
 import tempfile
 import time
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -44,6 +52,7 @@ from flytrack.errors import FlytrackError
 from flytrack.evaluate import flag_line, flag_scores, frame_errors, read_kinematics
 from flytrack.io import load_recording
 from flytrack.prior import MotionDatabase, default_database, read_pose_csv
+from flytrack.span_search import SpanSearchConfig
 from flytrack.synth import SynthConfig, synthesize
 from flytrack.track import TrackConfig, track_recording
 from flytrack.track_output import write_track
@@ -71,7 +80,8 @@ def flight_folders(folder: Path, names=None) -> list[Path]:
 def flight_config(flight: Path, seed: int, calibration: Path | None = None,
                   **options) -> SynthConfig:
     """The synthetic recording of a real flight: its motion through its calibration (or
-    ``calibration``), 512 x 512, drawn as an unlike fly of its body and wing lengths."""
+    ``calibration``), 512 x 512, drawn as an unlike fly of its body and wing lengths;
+    ``options``: other SynthConfig fields (the image model)."""
     body, wing = LENGTHS.get(flight.name, (None, None))
     return SynthConfig(motion=str(flight / "motion.csv"),
                        calibration=str(calibration or flight / "calibration.csv"),
@@ -153,18 +163,20 @@ def score(track_dir: Path, rec_dir: Path, body_length: float) -> dict:
     return out
 
 
-def run(flight: Path, seed: int, init: str, prior, tmp: Path, views) -> dict:
+def run(flight: Path, seed: int, init: str, prior, tmp: Path, views,
+        config: TrackConfig | None = None, image: dict | None = None) -> dict:
     rec_dir = tmp / f"{flight.name}_{seed}_{init}"
     cal = flight / "calibration.csv"
     if views is not None:
         cols = np.loadtxt(cal, delimiter=",", ndmin=2)[:, views]
         cal = tmp / f"{flight.name}_views.csv"
         np.savetxt(cal, cols, delimiter=",", fmt="%.12g")
-    synthesize(rec_dir, flight_config(flight, seed, cal), overwrite=True)
+    synthesize(rec_dir, flight_config(flight, seed, cal, **(image or {})), overwrite=True)
     rec = load_recording(rec_dir)
     t0 = time.perf_counter()
     try:
-        result = track_recording(rec, prior=prior, config=TrackConfig(auto_init=init == "auto"))
+        result = track_recording(rec, prior=prior,
+                                 config=replace(config or TrackConfig(), auto_init=init == "auto"))
     except FlytrackError as exc:
         return {"failed": str(exc).split(": ", 1)[-1][:70]}
     dt = time.perf_counter() - t0
@@ -189,7 +201,21 @@ def main() -> None:
     ap.add_argument("--views", default=None, help="keep these cameras, e.g. 0,1")
     ap.add_argument("--prior", choices=["default", "others"], default="default",
                     help="the shipped database, or the other flights of FOLDER")
+    ap.add_argument("--one-way", action="store_true", help="track forward only")
+    ap.add_argument("--no-span-search", action="store_true",
+                    help="no search about the wings' span once done")
+    ap.add_argument("--noise", type=float, default=None, help="image noise (fraction of white)")
+    ap.add_argument("--shutter-us", type=float, default=None, help="exposure (microseconds)")
+    ap.add_argument("--no-legs", action="store_true", help="draw the fly without legs")
+    ap.add_argument("--no-defocus", action="store_true", help="draw the images in focus")
     args = ap.parse_args()
+    config = TrackConfig(both_ways=not args.one_way,
+                         span_search=SpanSearchConfig(enabled=not args.no_span_search))
+    image = {k: v for k, v in (("noise", args.noise),
+                               ("shutter_s", None if args.shutter_us is None
+                                else 1e-6 * args.shutter_us),
+                               ("legs", False if args.no_legs else None),
+                               ("defocus", False if args.no_defocus else None)) if v is not None}
     flights = flight_folders(args.folder, args.flights)
     views = None if args.views is None else [int(v) for v in args.views.split(",")]
     every = flight_folders(args.folder)
@@ -203,7 +229,11 @@ def main() -> None:
 
     print(f"real flights: {[p.name for p in flights]}, seeds {args.seeds}, an unlike fly, "
           f"{'all cameras' if views is None else f'cameras {views}'}, prior: "
-          f"{'shipped database' if args.prior == 'default' else 'the other flights'}")
+          f"{'shipped database' if args.prior == 'default' else 'the other flights'}"
+          + "".join(f", {k} {v:g}" if not isinstance(v, bool) else f", {k} {v}"
+                    for k, v in image.items())
+          + (", forward only" if args.one_way else "")
+          + (", no span search" if args.no_span_search else ""))
     print("r.m.s. raw / bias-removed: position % BL, angles deg; AoA mid-stroke; "
           "wrong = wing > 30 or roll > 20 deg off (fly in >= 2 views), flagged = status not ok")
     head = (f"{'flight':8s} {'seed':>4s} {'init':6s} "
@@ -216,7 +246,8 @@ def main() -> None:
         for flight in flights:
             for init in args.init:
                 for seed in args.seeds:
-                    r = run(flight, seed, init, prior_for(flight), Path(tmp), views)
+                    r = run(flight, seed, init, prior_for(flight), Path(tmp), views, config,
+                            image)
                     if "failed" in r:
                         print(f"{flight.name:8s} {seed:4d} {init:6s} initialization failed: "
                               f"{r['failed']}", flush=True)
