@@ -48,7 +48,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from flytrack.errors import FlytrackError
+from flytrack.errors import FlytrackError, InputError
 from flytrack.evaluate import flag_line, flag_scores, frame_errors, read_kinematics
 from flytrack.io import load_recording
 from flytrack.prior import MotionDatabase, default_database, read_pose_csv
@@ -216,6 +216,10 @@ def main() -> None:
                                 else 1e-6 * args.shutter_us),
                                ("legs", False if args.no_legs else None),
                                ("defocus", False if args.no_defocus else None)) if v is not None}
+    try:  # the image model's options checked once, before any flight is drawn
+        SynthConfig(**image)
+    except InputError as exc:
+        raise SystemExit(f"real_flights.py: {exc}") from None
     flights = flight_folders(args.folder, args.flights)
     views = None if args.views is None else [int(v) for v in args.views.split(",")]
     every = flight_folders(args.folder)

@@ -169,7 +169,9 @@ def test_synth_keeps_an_existing_output(tmp_path):
 
 @pytest.mark.parametrize(("kw", "msg"), [({"cameras": 5}, "2 to 4 cameras"),
                                           ({"scenario": "hover"}, "scenario one of"),
-                                          ({"size": 8}, "image size")])
+                                          ({"size": 8}, "image size"),
+                                          ({"shutter_s": -5e-6}, "shutter"),
+                                          ({"noise": 0.7}, "noise from 0 to 0.5")])
 def test_synth_config_validation(kw, msg):
     from flytrack.errors import InputError
 

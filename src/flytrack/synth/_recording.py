@@ -108,6 +108,8 @@ class SynthConfig:
             raise InputError(f"Expected an image size from 32 to 4096 px, got {self.size}")
         if not 0 <= self.noise < 0.5:
             raise InputError(f"Expected noise from 0 to 0.5 (fraction of white), got {self.noise}")
+        if not 0 <= self.shutter_s < 1:
+            raise InputError(f"Expected a shutter (exposure) from 0 to 1 s, got {self.shutter_s:g}")
         if self.orientation not in ("upright", "random"):
             raise InputError(f"Expected orientation 'upright' or 'random', got "
                              f"{self.orientation!r}")
