@@ -211,11 +211,15 @@ def main() -> None:
     args = ap.parse_args()
     config = TrackConfig(both_ways=not args.one_way,
                          span_search=SpanSearchConfig(enabled=not args.no_span_search))
-    image = {k: v for k, v in (("noise", args.noise),
-                               ("shutter_s", None if args.shutter_us is None
-                                else 1e-6 * args.shutter_us),
-                               ("legs", False if args.no_legs else None),
-                               ("defocus", False if args.no_defocus else None)) if v is not None}
+    image = {}  # the image model's options changed from the default
+    if args.noise is not None:
+        image["noise"] = args.noise
+    if args.shutter_us is not None:
+        image["shutter_s"] = 1e-6 * args.shutter_us
+    if args.no_legs:
+        image["legs"] = False
+    if args.no_defocus:
+        image["defocus"] = False
     try:  # the image model's options checked once, before any flight is drawn
         SynthConfig(**image)
     except InputError as exc:
@@ -234,8 +238,7 @@ def main() -> None:
     print(f"real flights: {[p.name for p in flights]}, seeds {args.seeds}, an unlike fly, "
           f"{'all cameras' if views is None else f'cameras {views}'}, prior: "
           f"{'shipped database' if args.prior == 'default' else 'the other flights'}"
-          + "".join(f", {k} {v:g}" if not isinstance(v, bool) else f", {k} {v}"
-                    for k, v in image.items())
+          + "".join(f", {k} {v}" for k, v in image.items())
           + (", forward only" if args.one_way else "")
           + (", no span search" if args.no_span_search else ""))
     print("r.m.s. raw / bias-removed: position % BL, angles deg; AoA mid-stroke; "
