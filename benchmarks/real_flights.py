@@ -6,6 +6,7 @@ Run: python benchmarks/real_flights.py FLIGHTS [--seeds 1 2] [--init clicks auto
                                               [--one-way] [--no-span-search]
                                               [--noise 0.03] [--shutter-us 150]
                                               [--no-legs] [--no-defocus]
+                                              [--every 2]
 
 FLIGHTS is a folder of real flights, one sub-folder each with ``motion.csv`` (the columns
 of pose.csv, in flytrack's conventions) and ``calibration.csv`` (DLT, 11 rows, one column
@@ -31,6 +32,8 @@ passes its own digitized flights with ``flytrack track --prior``. ``--one-way`` 
 how much less accurate). ``--noise``, ``--shutter-us``, ``--no-legs`` and ``--no-defocus``
 draw the same flights with another image model (the image noise, the exposure that blurs
 the moving wings, the legs, the defocus): how much the result depends on the images.
+``--every 2`` keeps every second frame of each flight: the same motion filmed by a camera
+half as fast (3000 frames/s), twice the motion between frames.
 
 The original MATLAB tracker, on the real videos of these flights, agreed with manual
 digitizing to about 5 deg (body axis, wing span) and 8 deg (wing leading edge), median.
@@ -78,12 +81,12 @@ def flight_folders(folder: Path, names=None) -> list[Path]:
 
 
 def flight_config(flight: Path, seed: int, calibration: Path | None = None,
-                  **options) -> SynthConfig:
-    """The synthetic recording of a real flight: its motion through its calibration (or
-    ``calibration``), 512 x 512, drawn as an unlike fly of its body and wing lengths;
-    ``options``: other SynthConfig fields (the image model)."""
+                  motion: Path | None = None, **options) -> SynthConfig:
+    """The synthetic recording of a real flight: its motion (or ``motion``) through its
+    calibration (or ``calibration``), 512 x 512, drawn as an unlike fly of its body and wing
+    lengths; ``options``: other SynthConfig fields (the image model)."""
     body, wing = LENGTHS.get(flight.name, (None, None))
-    return SynthConfig(motion=str(flight / "motion.csv"),
+    return SynthConfig(motion=str(motion or flight / "motion.csv"),
                        calibration=str(calibration or flight / "calibration.csv"),
                        image_size=(512, 512), up=(0.0, 0.0, -1.0), body_length=body,
                        wing_length=wing, seed=seed, **options)
@@ -163,15 +166,32 @@ def score(track_dir: Path, rec_dir: Path, body_length: float) -> dict:
     return out
 
 
+def slower_motion(flight: Path, every: int, tmp: Path) -> Path:
+    """The flight's motion as a camera ``every`` times slower films it: every ``every``-th
+    row of ``motion.csv``, numbered again from 0 with its times kept (so that its rate is
+    the table's over ``every``), written in ``tmp``."""
+    lines = (flight / "motion.csv").read_text().splitlines()
+    rows = [line.split(",", 1) for line in lines[1::every] if line.strip()]
+    out = tmp / f"{flight.name}_every{every}.csv"
+    out.write_text("\n".join([lines[0], *(f"{i},{rest[1]}" for i, rest in enumerate(rows))])
+                   + "\n")
+    return out
+
+
 def run(flight: Path, seed: int, init: str, prior, tmp: Path, views,
-        config: TrackConfig | None = None, image: dict | None = None) -> dict:
+        config: TrackConfig | None = None, image: dict | None = None, every: int = 1) -> dict:
     rec_dir = tmp / f"{flight.name}_{seed}_{init}"
     cal = flight / "calibration.csv"
     if views is not None:
         cols = np.loadtxt(cal, delimiter=",", ndmin=2)[:, views]
         cal = tmp / f"{flight.name}_views.csv"
         np.savetxt(cal, cols, delimiter=",", fmt="%.12g")
-    synthesize(rec_dir, flight_config(flight, seed, cal, **(image or {})), overwrite=True)
+    image = dict(image or {})
+    motion = None
+    if every > 1:  # played at its own rate, the table's over ``every``
+        motion = slower_motion(flight, every, tmp)
+        image["fps"] = None
+    synthesize(rec_dir, flight_config(flight, seed, cal, motion, **image), overwrite=True)
     rec = load_recording(rec_dir)
     t0 = time.perf_counter()
     try:
@@ -208,7 +228,12 @@ def main() -> None:
     ap.add_argument("--shutter-us", type=float, default=None, help="exposure (microseconds)")
     ap.add_argument("--no-legs", action="store_true", help="draw the fly without legs")
     ap.add_argument("--no-defocus", action="store_true", help="draw the images in focus")
+    ap.add_argument("--every", type=int, default=1,
+                    help="every N-th frame only: a camera N times slower (default 1)")
     args = ap.parse_args()
+    if args.every < 1:
+        raise SystemExit(f"real_flights.py: --every: expected a whole number of at least 1, "
+                         f"got {args.every}")
     config = TrackConfig(both_ways=not args.one_way,
                          span_search=SpanSearchConfig(enabled=not args.no_span_search))
     image = {}  # the image model's options changed from the default
@@ -226,21 +251,23 @@ def main() -> None:
         raise SystemExit(f"real_flights.py: {exc}") from None
     flights = flight_folders(args.folder, args.flights)
     views = None if args.views is None else [int(v) for v in args.views.split(",")]
-    every = flight_folders(args.folder)
-    if args.prior == "others" and len(every) < 2:
+    all_flights = flight_folders(args.folder)
+    if args.prior == "others" and len(all_flights) < 2:
         raise SystemExit(f"{args.folder}: --prior others needs at least two flights")
 
     def prior_for(flight: Path) -> MotionDatabase:
         if args.prior == "default":
             return default_database()
-        return MotionDatabase([read_pose_csv(p / "motion.csv") for p in every if p != flight])
+        return MotionDatabase([read_pose_csv(p / "motion.csv") for p in all_flights
+                               if p != flight])
 
     print(f"real flights: {[p.name for p in flights]}, seeds {args.seeds}, an unlike fly, "
           f"{'all cameras' if views is None else f'cameras {views}'}, prior: "
           f"{'shipped database' if args.prior == 'default' else 'the other flights'}"
           + "".join(f", {k} {v}" for k, v in image.items())
           + (", forward only" if args.one_way else "")
-          + (", no span search" if args.no_span_search else ""))
+          + (", no span search" if args.no_span_search else "")
+          + (f", one frame in {args.every}" if args.every > 1 else ""))
     print("r.m.s. raw / bias-removed: position % BL, angles deg; AoA mid-stroke; "
           "wrong = wing > 30 or roll > 20 deg off (fly in >= 2 views), flagged = status not ok")
     head = (f"{'flight':8s} {'seed':>4s} {'init':6s} "
@@ -254,7 +281,7 @@ def main() -> None:
             for init in args.init:
                 for seed in args.seeds:
                     r = run(flight, seed, init, prior_for(flight), Path(tmp), views, config,
-                            image)
+                            image, args.every)
                     if "failed" in r:
                         print(f"{flight.name:8s} {seed:4d} {init:6s} initialization failed: "
                               f"{r['failed']}", flush=True)

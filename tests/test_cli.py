@@ -269,6 +269,30 @@ def test_track_can_go_forward_only(small_recording, tmp_path, capsys, monkeypatc
     assert seen == [6]  # once, for the run without the flag
 
 
+def test_track_can_predict_from_the_database_alone(small_recording, tmp_path, capsys,
+                                                   monkeypatch):
+    """--database-only: the track's own wingbeats are never asked, and track.h5 says so."""
+    import flytrack.prior as P
+
+    asked = []
+    real = P.OwnWingbeats.predict
+
+    def spy(self, history):
+        asked.append(len(history))
+        return real(self, history)
+
+    monkeypatch.setattr(P.OwnWingbeats, "predict", spy)
+    said = {}
+    for flag in ([], ["--database-only"], ["--no-prior"]):
+        before = len(asked)
+        attrs = _tracked_attrs(small_recording, tmp_path / (flag[0].strip("-") if flag else "own"),
+                               ["--frames", "0:5", "--one-way", *flag], capsys)
+        said[tuple(flag)] = (attrs["options"]["prediction"], len(asked) - before)
+    assert said[()][0].startswith("the track's own wingbeats") and said[()][1] > 0
+    assert said[("--database-only",)] == ("the database", 0)
+    assert said[("--no-prior",)] == ("constant velocity", 0)
+
+
 def _tracked_attrs(recording, out, args, capsys) -> dict:
     """``flytrack track RECORDING -o OUT ARGS`` (which must succeed) and its track.h5's
     attributes, the JSON ones decoded."""

@@ -19,7 +19,13 @@ from flytrack.init import registration_model, triangulate_init_points
 from flytrack.io import load_recording
 from flytrack.kinematics import body_quaternion, wing_angles, wing_quaternion
 from flytrack.model import FlyModel, FlyShape, body_turn_deg, make_state, wing_turn_deg
-from flytrack.prior import MotionDatabase, constant_velocity, default_database, read_pose_csv
+from flytrack.prior import (
+    MotionDatabase,
+    OwnWingbeats,
+    constant_velocity,
+    default_database,
+    read_pose_csv,
+)
 from flytrack.register import frame_targets, register, residuals
 from flytrack.span_search import SpanSearchConfig
 from flytrack.synth import SynthConfig, make_trajectory, synthesize
@@ -183,6 +189,63 @@ def test_a_database_played_backwards_predicts_motion_run_backwards():
     assert back._near is not None
     again = db.reversed()
     assert again is back and again._near is None and again._calls == 0
+
+
+def _wing_error_deg(a, b):
+    return max(np.rad2deg((Rotation.from_quat(a[s]).inv() * Rotation.from_quat(b[s]))
+                          .magnitude()) for s in (slice(7, 11), slice(11, 15)))
+
+
+@pytest.mark.parametrize("fps", [3000.0, 6000.0])
+def test_own_wingbeats_foresee_a_wingbeat_the_database_does_not_know(fps):
+    # a fly whose wingbeat (250 Hz, its own rotation) is not the database's, filmed slowly
+    traj = _trajectory_at(250.0, 43)
+    poses = traj.poses(np.arange(int(0.03 * fps)) / fps)
+    own = OwnWingbeats(fps)
+    db = default_database()
+    e_own, e_db, e_cv = [], [], []
+    for k in range(own.min, len(poses)):
+        pred = own.predict(list(poses[:k]))
+        assert pred is not None and pred.shape == (15,)
+        db.reset()
+        e_own.append(_wing_error_deg(pred, poses[k]))
+        e_db.append(_wing_error_deg(db.predict(poses[k - db.m:k])[0], poses[k]))
+        e_cv.append(_wing_error_deg(constant_velocity(poses[k - 2], poses[k - 1]), poses[k]))
+    assert np.median(e_own) < 0.5 * np.median(e_cv)
+    assert np.median(e_own) < np.median(e_db)
+    assert np.percentile(e_own, 90) < 0.5 * np.percentile(e_cv, 90)
+    # the body is carried on at constant velocity
+    k = len(poses) - 1
+    pred = own.predict(list(poses[:k]))
+    np.testing.assert_allclose(pred[:7], constant_velocity(poses[k - 2], poses[k - 1])[:7])
+
+
+def test_own_wingbeats_repeat_an_exactly_periodic_beat():
+    # a beat of exactly 24 frames: the frame one beat before says where the wing goes
+    fps, period = 6000.0, 24
+    traj = _trajectory_at(fps / period, 44)
+    poses = traj.poses(np.arange(120) / fps)
+    own = OwnWingbeats(fps, scales=(1.0,))
+    for k in (60, 87, 119):
+        assert _wing_error_deg(own.predict(list(poses[:k])), poses[k]) < 1e-6
+
+
+def test_own_wingbeats_say_nothing_too_early_or_of_still_wings():
+    fps = 6000.0
+    traj = _trajectory_at(220.0, 45)
+    poses = traj.poses(np.arange(120) / fps)
+    own = OwnWingbeats(fps)
+    assert own.predict(list(poses[:own.min - 1])) is None
+    assert own.predict(list(poses[:own.min])) is not None
+    still = np.repeat(poses[50:51], 60, axis=0)
+    assert own.predict(list(still)) is None
+    # a history unlike anything before it (the left wing's span reversed in the last
+    # frames) matches nothing within the cost limit
+    odd = poses[:60].copy()
+    odd[-5:, 7:11] = (Rotation.from_euler("z", 180, degrees=True)
+                      * Rotation.from_quat(odd[-5:, 7:11])).as_quat()
+    assert own.predict(list(poses[:60])) is not None
+    assert own.predict(list(odd)) is None
 
 
 def test_default_database_loads_and_predicts():
@@ -666,9 +729,12 @@ def test_a_wing_turned_about_its_span_is_taken_from_the_backward_pass(flight_rec
     prior = default_database()
     # in the model's own body frame, as the passes inside the tracker are, and with the
     # wings as the pass left them (the search about the span comes after both ways)
+    # predicted by the database alone: the passes' last frames, where the backward pass
+    # starts, are the database's (the own wingbeats, which change them, are tested above)
+    cfg = TrackConfig(own_wingbeats=False)
     one = track_recording(rec, prior=prior,
-                          config=TrackConfig(both_ways=False, click_axis_max_deg=None,
-                                             span_search=SpanSearchConfig(enabled=False)))
+                          config=replace(cfg, both_ways=False, click_axis_max_deg=None,
+                                         span_search=SpanSearchConfig(enabled=False)))
     assert "both ways" not in one.timing
     # the left wing turned 60 deg about its span for ten frames, as a pass carries a
     # rotation taken wrong at a reversal through a half-stroke
@@ -682,7 +748,7 @@ def test_a_wing_turned_about_its_span_is_taken_from_the_backward_pass(flight_rec
         return check_wings(part_masks(model, x, rec.cameras, targets), targets).overlap
 
     assert overlap(bad[25])["left_wing"] < overlap(one.state[25])["left_wing"]
-    both = flip_result(_wings_both_ways(rec, replace(one, state=bad), prior, TrackConfig(),
+    both = flip_result(_wings_both_ways(rec, replace(one, state=bad), prior, cfg,
                                         make_segmenters(rec)))  # as the track finishes
 
     def psi_err(states):
@@ -710,7 +776,7 @@ def test_a_wing_turned_about_its_span_is_taken_from_the_backward_pass(flight_rec
 
     monkeypatch.setattr(T, "track_recording", spy)
     status = ["ok"] * 44 + ["poor_fit", "poor_fit", "ok", "poor_fit"]
-    _wings_both_ways(rec, replace(one, status=status, state=bad), prior, TrackConfig(),
+    _wings_both_ways(rec, replace(one, status=status, state=bad), prior, cfg,
                      make_segmenters(rec))
     assert starts == [43]
 
@@ -805,10 +871,12 @@ def test_a_backward_pass_that_loses_the_fly_starts_again_from_the_track(flight_r
 
     rec = load_recording(flight_recording)
     prior = default_database()
-    # the first pass as the backward pass meets it (before the search about the span)
+    # the first pass as the backward pass meets it (before the search about the span),
+    # predicted by the database alone (as the wings turned about the span above)
+    cfg = TrackConfig(own_wingbeats=False)
     one = track_recording(rec, prior=prior,
-                          config=TrackConfig(both_ways=False,
-                                             span_search=SpanSearchConfig(enabled=False)))
+                          config=replace(cfg, both_ways=False,
+                                         span_search=SpanSearchConfig(enabled=False)))
     assert all(s == "ok" for s in one.status[30:])
     # the pass's start, the track's last frame, given a body turned over 90 deg: the pass
     # is lost there at once (it cannot turn the body back faster than a fly can)
@@ -824,7 +892,6 @@ def test_a_backward_pass_that_loses_the_fly_starts_again_from_the_track(flight_r
         return real(rec, **kw)
 
     monkeypatch.setattr(T, "track_recording", spy)
-    cfg = TrackConfig()
     length = one.shape.head_tip[0] - one.shape.tail[0]
     back = _backward_pass(rec, bad, one.n - 1, prior, cfg, make_segmenters(rec), length)
     k_last = int(one.frames[-1])

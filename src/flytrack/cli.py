@@ -241,10 +241,15 @@ SPAN_SEARCH_SAID = ("wings that fit worse than the median or that two views see 
                     "their plane, searched until none changes")
 
 
+#: what track.h5's options say of the prediction by default
+OWN_WINGBEATS_SAID = ("the track's own wingbeats before, once it has 6 ms of them; the "
+                      "database before that")
+
+
 def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, *,
                auto_init=False, fit_shape=False, keyframes=None, progress=None,
                keep_turned_over=False, fixed_wings=False, one_way=False, model_axis=False,
-               no_span_search=False):
+               no_span_search=False, database_only=False):
     """Track a recording into ``output``; return (result, paths, seconds).
 
     ``keyframes``: a keyframes.csv to anchor the track on (keyframes.py); ``progress``
@@ -269,7 +274,7 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
                          flip=FlipConfig(enabled=not keep_turned_over), both_ways=not one_way,
                          span_search=SpanSearchConfig(enabled=not no_span_search),
                          click_axis_max_deg=None if model_axis else
-                         TrackConfig.click_axis_max_deg)
+                         TrackConfig.click_axis_max_deg, own_wingbeats=not database_only)
     kfs = None
     if keyframes is not None:
         from .errors import RecordingError
@@ -308,6 +313,8 @@ def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, 
                "wing_outline": "the model's" if fixed_wings else "chord profile fitted",
                "wings": "forward only" if one_way else "better of forward and backward",
                "span_search": "off" if no_span_search else SPAN_SEARCH_SAID,
+               "prediction": ("constant velocity" if no_prior else
+                              "the database" if database_only else OWN_WINGBEATS_SAID),
                "body_axis": ("the model's" if not result.shape.axis_pitch_deg else
                              "the clicked head-tail line (the model's outline turned "
                              f"{result.shape.axis_pitch_deg:+.1f} deg about the body y axis)")}
@@ -360,20 +367,24 @@ def _status_line(result) -> str:
 @click.option("--no-span-search", is_flag=True,
               help="Do not search each badly fitting wing's rotation about its span again "
                    "once the track is done (faster; the angle of attack less accurate).")
+@click.option("--database-only", is_flag=True,
+              help="Predict the wings from the database alone, as the paper does: not from "
+                   "the track's own wingbeats before.")
 @click.option("--model-axis", is_flag=True,
               help="Measure the body's angles about the model's own axis: do not turn the "
                    "body frame to the head-tail line of the clicked init points.")
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
 def track(recording, output, frame_spec, prior_files, no_prior, auto_init, fit_shape,
-          keyframes, keep_turned_over, fixed_wings, one_way, no_span_search, model_axis,
-          overwrite):
+          keyframes, keep_turned_over, fixed_wings, one_way, no_span_search, database_only,
+          model_axis, overwrite):
     """Track the fly's body and wings in RECORDING."""
     result, paths, seconds = _run_track(recording, output, frame_spec, prior_files, no_prior,
                                         overwrite, auto_init=auto_init, fit_shape=fit_shape,
                                         keyframes=keyframes,
                                         keep_turned_over=keep_turned_over,
                                         fixed_wings=fixed_wings, one_way=one_way,
-                                        model_axis=model_axis, no_span_search=no_span_search)
+                                        model_axis=model_axis, no_span_search=no_span_search,
+                                        database_only=database_only)
     click.echo(f"tracked {result.n} frames in {seconds:.1f} s ({result.n / seconds:.1f} "
                f"frames/s): {_status_line(result)}")
     if result.message:

@@ -36,7 +36,8 @@ from .kernels import best_window
 from .kinematics import finite_runs
 from .model import align_state, normalize_state
 
-__all__ = ["MotionDatabase", "constant_velocity", "default_database", "read_pose_csv"]
+__all__ = ["MotionDatabase", "OwnWingbeats", "constant_velocity", "default_database",
+           "read_pose_csv"]
 
 POSE_STATE_COLUMNS = ("x", "y", "z", "qb_x", "qb_y", "qb_z", "qb_w", "qlw_x", "qlw_y", "qlw_z",
                       "qlw_w", "qrw_x", "qrw_y", "qrw_z", "qrw_w")
@@ -62,6 +63,13 @@ def constant_velocity(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
     out[3:7] = (r1[0] * (inv0[0] * r1[0])).as_quat()
     out[7:15] = ((r1[1:] * inv0[1:]) * r1[1:]).as_quat().ravel()
     return align_state(normalize_state(out), cur)
+
+
+def _spans(q: np.ndarray) -> np.ndarray:
+    """The span direction (the rotation's y column) of wing quaternions (N, 4), (N, 3)."""
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.ascontiguousarray(np.column_stack(
+        [2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w)]))
 
 
 def _resample(seq: np.ndarray, scale: float) -> np.ndarray:
@@ -202,11 +210,7 @@ class MotionDatabase:
     def _features(self, q: np.ndarray) -> np.ndarray:
         """What a wing is matched on: its quaternion, or its span direction (y column)."""
         q = np.ascontiguousarray(q, dtype=float)
-        if self.match_on == "quaternion":
-            return q
-        x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-        return np.ascontiguousarray(np.column_stack(
-            [2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w)]))
+        return q if self.match_on == "quaternion" else _spans(q)
 
     def _match_rows(self, h: np.ndarray, rows) -> tuple[float, float, int]:
         """Eq. 8 over ``rows`` of the scaled copies (all when None), compiled."""
@@ -273,3 +277,76 @@ def default_database(**kw) -> MotionDatabase:
     seqs = [read_pose_csv(Path(str(p))) for p in sorted(root.iterdir(), key=lambda p: p.name)
             if p.name.endswith(".csv")]
     return MotionDatabase(seqs, **kw)
+
+
+class OwnWingbeats:
+    """The prediction from the track's own wingbeats before (past the paper): the last
+    ``span_s`` seconds of the states the pass has tracked, but the last ``gap_s``, as a
+    motion database, matched and applied as the shipped one is (Eqs. 8-10, on the span).
+
+    A wingbeat repeats: one beat before, the same fly's wing went where it goes now, at
+    this frame rate and wingbeat frequency, turning about its span as it does. Predicted
+    from the truth's own history (``benchmarks/prediction.py``, three real flights), this
+    foresees the wing's rotation about its span 5-6 deg off (median) at 6000 frames/s,
+    where the shipped database (the generator's motion) is 7-11 deg off, and 8-11 deg at
+    3000 frames/s, where the shipped database is 15-23 and constant velocity 21-32. The
+    last ``gap_s`` (shorter
+    than a wingbeat) is left out: a window ending a frame or two before the present
+    matches it trivially and says only "constant velocity". The copies span ``scales`` (a
+    wingbeat that quickens or slows by a tenth), made by normalised linear interpolation
+    of the quaternions (steps of a few degrees: Slerp's to about 1e-4). Nothing is
+    predicted before ``min_s`` of history (a wingbeat or more), nor for still wings.
+    """
+
+    def __init__(self, fps: float, *, m: int = 5, span_s: float = 0.015,
+                 gap_s: float = 0.0015, min_s: float = 0.006, max_cost: float = 0.12,
+                 scales: Sequence[float] = (0.9, 1.0, 1.1), min_motion: float = 0.05):
+        self.m = m
+        self.span = max(int(round(span_s * fps)), 1)
+        self.gap = max(int(round(gap_s * fps)), m)
+        self.min = max(int(round(min_s * fps)), self.gap + 2 * m)
+        self.max_cost = max_cost
+        self.scales = np.asarray(scales, float)
+        self.min_motion = min_motion
+
+    def predict(self, history) -> np.ndarray | None:
+        """The next state from the tracked states ``history`` (N, 15), the last one
+        current; None where the history is too short for a wingbeat before, the wings are
+        still, or nothing in it matches the last ``m`` states within ``max_cost``."""
+        h = np.asarray(history[-self.span:], float)
+        if len(h) < self.min:
+            return None
+        recent = h[-self.m:]
+        if all(1.0 - abs(float(recent[0, s] @ recent[-1, s])) <= 0.5 * self.min_motion ** 2
+               for s in (slice(7, 11), slice(11, 15))):
+            return None  # still wings match any still moment
+        past = h[:len(h) - self.gap, 7:15].reshape(-1, 2, 4).copy()
+        # each wing's quaternions on one side (continuous), to interpolate
+        flip = np.cumprod(np.where(np.sum(past[1:] * past[:-1], axis=2) < 0, -1.0, 1.0),
+                          axis=0)
+        past[1:] *= flip[:, :, None]
+        n = len(past)
+        copies, valid = [], []
+        for sc in self.scales:
+            t = np.linspace(0.0, n - 1.0, max(int(round(sc * (n - 1))) + 1, 2))
+            i0 = np.minimum(t.astype(int), n - 2)
+            f = (t - i0)[:, None, None]
+            q = (1.0 - f) * past[i0] + f * past[i0 + 1]
+            copies.append(q / np.linalg.norm(q, axis=2, keepdims=True))
+            v = np.zeros(len(t), bool)
+            v[self.m - 1:-1] = True  # a window of m ends here and a next sample exists
+            valid.append(v)
+        seq = np.concatenate(copies)
+        valid = np.concatenate(valid)
+        j, cost = best_window(_spans(seq[:, 0]), _spans(seq[:, 1]),
+                              _spans(np.ascontiguousarray(recent[:, 7:11])),
+                              _spans(np.ascontiguousarray(recent[:, 11:15])),
+                              np.arange(len(seq)), valid, False)
+        if j < 0 or cost / (2 * self.m) > self.max_cost:
+            return None
+        cur = h[-1]
+        out = constant_velocity(h[-2], cur)
+        # Eqs. 9-10: the wings' motion from the match to its next sample, applied
+        dq = _rot(seq[j + 1]) * _rot(seq[j]).inv()
+        out[7:15] = (dq * _rot(cur[7:15])).as_quat().ravel()
+        return align_state(normalize_state(out), cur)

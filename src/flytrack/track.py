@@ -27,7 +27,7 @@ from .io import Recording
 from .kinematics import finite_runs
 from .model import WING_SIDES, WING_SLICES, FlyModel, FlyShape, body_turn_deg, wing_turn_deg
 from .pipeline import segmented_frames
-from .prior import MotionDatabase, constant_velocity
+from .prior import MotionDatabase, OwnWingbeats, constant_velocity
 from .quality import (
     EVIDENCE,
     PART_STATUS_COLUMNS,
@@ -147,6 +147,9 @@ class TrackConfig:
     # digitizer's body axis is the head-tail line. Not by more than this (deg; None: the
     # model's own axis)
     click_axis_max_deg: float | None = 15.0
+    # the wings predicted from the track's own wingbeats before where it has them
+    # (prior.OwnWingbeats), the database elsewhere; with a database only (no --no-prior)
+    own_wingbeats: bool = True
 
     def one_pass(self) -> TrackConfig:
         """These options for one pass of a larger track (the repair's, the two ways from a
@@ -172,7 +175,7 @@ class TrackResult:
     iou: np.ndarray  # (N, C)
     status: list[str]
     iterations: np.ndarray
-    used_prior: np.ndarray  # (N,) bool: the database (not constant velocity) predicted
+    used_prior: np.ndarray  # (N,) bool: a prior (the database or the own wingbeats) predicted
     shape: FlyShape
     camera_names: list[str]
     timing: dict[str, float]
@@ -591,6 +594,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
         stop = lost_run_stop(cfg.repair.stop_after)
     if prior is not None:
         prior.reset()
+    own_beats = (OwnWingbeats(rec.fps, m=prior.m)
+                 if prior is not None and cfg.own_wingbeats else None)
     segs = copy.deepcopy(pristine)
     cams = rec.cameras
     n_cam = len(cams)
@@ -669,7 +674,10 @@ def track_recording(rec: Recording, *, frames: range | None = None,
             else:
                 since = states[hist_start:]
                 hist = np.array(since[-(prior.m if prior is not None else 2):])
-                if prior is not None and len(hist) >= prior.m:
+                own = own_beats.predict(since) if own_beats is not None else None
+                if own is not None:
+                    x_pred, prior_used = own, True
+                elif prior is not None and len(hist) >= prior.m:
                     x_pred, prior_used = prior.predict(hist)
                 elif len(since) >= 2:
                     x_pred = constant_velocity(since[-2], since[-1])
