@@ -1,6 +1,7 @@
 """End-to-end tracking speed: frames read, segmentation, prediction, registration + SPKF.
 
 Run: python benchmarks/speed.py [--frames 300] [--repeats 2] [--one-way] [--no-span-search]
+                                [--database-only]
 
 Tracks a synthetic voluntary take-off (3 cameras, 512 x 512, PNG frames on disk, read
 and segmented ahead in threads) and prints frames/s and the time per frame of each stage:
@@ -45,9 +46,12 @@ def main() -> None:
     ap.add_argument("--one-way", action="store_true", help="track forward only (as --one-way)")
     ap.add_argument("--no-span-search", action="store_true",
                     help="no search about the wings' span once done (as --no-span-search)")
+    ap.add_argument("--database-only", action="store_true",
+                    help="predict from the database alone (as --database-only)")
     args = ap.parse_args()
     config = TrackConfig(both_ways=not args.one_way,
-                         span_search=SpanSearchConfig(enabled=not args.no_span_search))
+                         span_search=SpanSearchConfig(enabled=not args.no_span_search),
+                         own_wingbeats=not args.database_only)
     with tempfile.TemporaryDirectory() as tmp:
         rec_dir = Path(tmp) / "rec"
         synthesize(rec_dir, SynthConfig(frames=args.frames, seed=args.seed, masks=False))
