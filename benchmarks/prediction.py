@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from flytrack.prior import OwnWingbeats, constant_velocity, default_database, read_pose_csv
-from one_step import wing_errors
+from one_step import _cell, wing_errors
 from real_flights import flight_folders
 
 
@@ -40,10 +40,6 @@ def errors(truth: np.ndarray, fps: float) -> dict[str, np.ndarray]:
         rows["constant velocity"].append(
             wing_errors(constant_velocity(truth[k - 2], truth[k - 1]), truth[k]))
     return {n: np.array(r).reshape(-1, 3) for n, r in rows.items()}
-
-
-def _cell(v: np.ndarray) -> str:
-    return f"{np.median(v):.1f} / {np.percentile(v, 90):.1f}"
 
 
 def main() -> None:

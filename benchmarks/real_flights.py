@@ -33,7 +33,7 @@ how much less accurate). ``--noise``, ``--shutter-us``, ``--no-legs`` and ``--no
 draw the same flights with another image model (the image noise, the exposure that blurs
 the moving wings, the legs, the defocus): how much the result depends on the images.
 ``--every 2`` keeps every second frame of each flight: the same motion filmed by a camera
-half as fast (3000 frames/s), twice the motion between frames.
+half as fast (3000 frames/s for flights at 6000), twice the motion between frames.
 
 The original MATLAB tracker, on the real videos of these flights, agreed with manual
 digitizing to about 5 deg (body axis, wing span) and 8 deg (wing leading edge), median.

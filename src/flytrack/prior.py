@@ -289,13 +289,14 @@ class OwnWingbeats:
     from the truth's own history (``benchmarks/prediction.py``, three real flights), this
     foresees the wing's rotation about its span 5-6 deg off (median) at 6000 frames/s,
     where the shipped database (the generator's motion) is 7-11 deg off, and 8-11 deg at
-    3000 frames/s, where the shipped database is 15-23 and constant velocity 21-32. The
-    last ``gap_s`` (shorter
-    than a wingbeat) is left out: a window ending a frame or two before the present
-    matches it trivially and says only "constant velocity". The copies span ``scales`` (a
-    wingbeat that quickens or slows by a tenth), made by normalised linear interpolation
-    of the quaternions (steps of a few degrees: Slerp's to about 1e-4). Nothing is
-    predicted before ``min_s`` of history (a wingbeat or more), nor for still wings.
+    3000 frames/s, where the shipped database is 15-23 and constant velocity 21-32.
+
+    The last ``gap_s`` (shorter than a wingbeat) is left out: a window ending a frame or
+    two before the present matches it trivially and says only "constant velocity". The
+    copies span ``scales`` (a wingbeat that quickens or slows by a tenth), made by
+    normalised linear interpolation of the quaternions (steps of a few degrees: Slerp's to
+    about 1e-4). Nothing is predicted before ``min_s`` of history (a wingbeat or more),
+    nor for still wings.
     """
 
     def __init__(self, fps: float, *, m: int = 5, span_s: float = 0.015,
