@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flytrack.prior import OwnWingbeats, constant_velocity, default_database, read_pose_csv
+from flytrack.prior import OwnWingbeats, constant_velocity, default_database
+from flytrack.synth import read_motion
 from one_step import _cell, wing_errors
 from real_flights import flight_folders
 
@@ -58,11 +59,9 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for every in args.every:
         for flight in flights:
-            truth = read_pose_csv(flight / "motion.csv")
-            times = np.loadtxt(flight / "motion.csv", delimiter=",", skiprows=1, usecols=1,
-                               ndmin=1)
-            fps = float(1.0 / np.median(np.diff(times))) / every
-            for name, a in errors(truth[::every], fps).items():
+            table = read_motion(flight / "motion.csv")
+            fps = table.fps / every
+            for name, a in errors(table.table[::every], fps).items():
                 if not len(a):
                     continue
                 print(f"| {flight.name} | {fps:.0f} | {name} | {len(a)} | {_cell(a[:, 0])} | "

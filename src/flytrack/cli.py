@@ -242,8 +242,8 @@ SPAN_SEARCH_SAID = ("wings that fit worse than the median or that two views see 
 
 
 #: what track.h5's options say of the prediction by default
-OWN_WINGBEATS_SAID = ("the track's own wingbeats before, once it has 6 ms of them; the "
-                      "database before that")
+OWN_WINGBEATS_SAID = ("the track's own wingbeats before, once it has a wingbeat of them; "
+                      "the database before that")
 
 
 def _run_track(recording, output, frame_spec, prior_files, no_prior, overwrite, *,

@@ -72,6 +72,21 @@ def _spans(q: np.ndarray) -> np.ndarray:
         [2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w)]))
 
 
+def _still_wings(h: np.ndarray, min_motion: float) -> bool:
+    """True when neither wing moved over the states ``h`` (a quaternion chord under
+    ``min_motion``): a still window matches any still moment of a database at any scale
+    and says nothing of what comes next."""
+    return all(1.0 - abs(float(h[0, s] @ h[-1, s])) <= 0.5 * min_motion ** 2
+               for s in (slice(7, 11), slice(11, 15)))
+
+
+def _wings_moved(before: np.ndarray, after: np.ndarray, cur: np.ndarray) -> np.ndarray:
+    """Both wings' quaternions (8,) ``cur`` moved as a match's went from ``before`` to
+    ``after`` (8,): Eq. 9, ``dQ = Q~_{j+1} Q~_j^-1``, and Eq. 10, ``Q_{k+1} = dQ Q_k``."""
+    dq = _rot(after) * _rot(before).inv()
+    return (dq * _rot(cur)).as_quat().ravel()
+
+
 def _resample(seq: np.ndarray, scale: float) -> np.ndarray:
     """A pose sequence (N, 15) played ``scale`` times slower: round(scale (N - 1)) + 1 samples."""
     n = len(seq)
@@ -223,14 +238,6 @@ class MotionDatabase:
         jj = int(idx[j])
         return float(cost / (2 * self.m)), float(self._scale[jj]), jj
 
-    def _still(self, h: np.ndarray) -> bool:
-        """True when neither wing moved over the history: a still window matches any
-        still moment of the database at any scale and says nothing of what comes next."""
-        for s in (slice(7, 11), slice(11, 15)):
-            if 1.0 - abs(float(h[0, s] @ h[-1, s])) > 0.5 * self.min_motion ** 2:
-                return False
-        return True
-
     def predict(self, history: np.ndarray) -> tuple[np.ndarray, bool]:
         """Predict the next state from tracked states (>= 2 rows, last one current).
 
@@ -240,7 +247,7 @@ class MotionDatabase:
         if len(h) < 2:
             raise InputError(f"Expected at least 2 states to predict from, got {len(h)}")
         cv = constant_velocity(h[-2], h[-1])
-        if len(h) < self.m or self._still(h[-self.m:]):
+        if len(h) < self.m or _still_wings(h[-self.m:], self.min_motion):
             return cv, False
         found = self.match(h)
         if found is None or found[0] > self.max_cost:
@@ -249,10 +256,7 @@ class MotionDatabase:
         seq = self._seq
         cur = h[-1]
         out = cv.copy()
-        for s in (slice(7, 11), slice(11, 15)):
-            # Eq. 9: dQ = Q~_{j+1} Q~_j^-1 ; Eq. 10: Q_{k+1} = dQ Q_k
-            dq = _rot(seq[j + 1, s]) * _rot(seq[j, s]).inv()
-            out[s] = (dq * _rot(cur[s])).as_quat()[0]
+        out[7:15] = _wings_moved(seq[j, 7:15], seq[j + 1, 7:15], cur[7:15])
         if self.body_from_database:
             # Eqs. 9 and 11, in the body frame so the database fly's heading does not matter
             b0, b1 = _rot(seq[j, 3:7]), _rot(seq[j + 1, 3:7])
@@ -318,9 +322,8 @@ class OwnWingbeats:
         if len(h) < self.min:
             return None
         recent = h[-self.m:]
-        if all(1.0 - abs(float(recent[0, s] @ recent[-1, s])) <= 0.5 * self.min_motion ** 2
-               for s in (slice(7, 11), slice(11, 15))):
-            return None  # still wings match any still moment
+        if _still_wings(recent, self.min_motion):
+            return None
         past = h[:len(h) - self.gap, 7:15].reshape(-1, 2, 4).copy()
         # each wing's quaternions on one side (continuous), to interpolate
         flip = np.cumprod(np.where(np.sum(past[1:] * past[:-1], axis=2) < 0, -1.0, 1.0),
@@ -347,7 +350,5 @@ class OwnWingbeats:
             return None
         cur = h[-1]
         out = constant_velocity(h[-2], cur)
-        # Eqs. 9-10: the wings' motion from the match to its next sample, applied
-        dq = _rot(seq[j + 1]) * _rot(seq[j]).inv()
-        out[7:15] = (dq * _rot(cur[7:15])).as_quat().ravel()
+        out[7:15] = _wings_moved(seq[j].ravel(), seq[j + 1].ravel(), cur[7:15])
         return align_state(normalize_state(out), cur)
