@@ -25,6 +25,7 @@ from flytrack.span_search import (
     SpanSearchConfig,
     search_frame,
     search_span_rotations,
+    span_move_deg,
     turned_about_span,
     turned_in_plane,
     two_view_axis,
@@ -39,13 +40,19 @@ def _turn_deg(a, b):
     return np.rad2deg((Rotation.from_quat(a).inv() * Rotation.from_quat(b)).magnitude())
 
 
-@given(st.floats(-80, 80), st.floats(-40, 40), st.floats(10, 170), st.floats(-90, 90), sides)
-def test_a_wing_turned_about_its_span_keeps_its_span_and_turns_its_chord(stroke, dev, psi,
-                                                                          deg, side):
+def _both_wings_at(stroke, dev, psi):
+    """A state, the body unturned at the origin, both wings at these angles (deg)."""
     x = np.zeros(15)
     x[3:7] = [0.0, 0.0, 0.0, 1.0]
     x[7:11] = wing_quaternion(*np.deg2rad([stroke, dev, psi]), "left_wing")
     x[11:15] = wing_quaternion(*np.deg2rad([stroke, dev, psi]), "right_wing")
+    return x
+
+
+@given(st.floats(-80, 80), st.floats(-40, 40), st.floats(10, 170), st.floats(-90, 90), sides)
+def test_a_wing_turned_about_its_span_keeps_its_span_and_turns_its_chord(stroke, dev, psi,
+                                                                          deg, side):
+    x = _both_wings_at(stroke, dev, psi)
     y = turned_about_span(x, side, deg)
     sl = slice(7, 11) if side == "left_wing" else slice(11, 15)
     other = slice(11, 15) if side == "left_wing" else slice(7, 11)
@@ -71,10 +78,9 @@ def clean(tmp_path_factory):
     return rec, read_pose_csv(out / "truth.csv"), registration_model(FlyShape())
 
 
-@pytest.mark.parametrize(("k", "deg"), [(3, -50.0), (3, 50.0), (3, -130.0), (5, -110.0)])
-def test_a_wing_the_fit_left_turned_about_its_span_is_found_again(clean, k, deg):
-    # (turned by more than 90 deg: the fit leaves it 84-125 deg off, where starts turned
-    # by 60 do not reach it)
+def _fitted_turned(clean, k: int, deg: float):
+    """Frame k's edges (a correspond function), one frame's process noise, and the fit
+    (10 iterations) from the truth with the right wing turned by deg about its span."""
     rec, truth, model = clean
     targets = frame_targets(rec, k, search_px=10.0)
 
@@ -83,7 +89,16 @@ def test_a_wing_the_fit_left_turned_about_its_span_is_found_again(clean, k, deg)
 
     P = process_noise(FilterConfig(), 1.0 / rec.fps)
     start = turned_about_span(truth[k], "right_wing", deg)
-    fit = update(model, start, P, correspond, FilterConfig(iterations=10, full_every=1))
+    return correspond, P, update(model, start, P, correspond,
+                                 FilterConfig(iterations=10, full_every=1))
+
+
+@pytest.mark.parametrize(("k", "deg"), [(3, -50.0), (3, 50.0), (3, -130.0), (5, -110.0)])
+def test_a_wing_the_fit_left_turned_about_its_span_is_found_again(clean, k, deg):
+    # (turned by more than 90 deg: the fit leaves it 84-125 deg off, where starts turned
+    # by 60 do not reach it)
+    rec, truth, model = clean
+    correspond, P, fit = _fitted_turned(clean, k, deg)
     assert _turn_deg(fit.x[11:15], truth[k][11:15]) > 30  # fitting longer does not undo it
     x, changed = search_frame(model, fit.x, correspond, P, FilterConfig(), SpanSearchConfig(),
                               ["right_wing"])
@@ -95,18 +110,41 @@ def test_a_wing_the_fit_left_turned_about_its_span_is_found_again(clean, k, deg)
     assert _turn_deg(x[7:11], truth[k][7:11]) < 5
 
 
+@given(st.floats(-80, 80), st.floats(-40, 40), st.floats(10, 170), st.floats(-170, 170),
+       st.floats(0, 150), sides)
+def test_the_span_moves_by_a_turn_away_from_it_and_not_by_one_about_it(stroke, dev, psi, deg,
+                                                                      tilt, side):
+    x = _both_wings_at(stroke, dev, psi)
+    sl = slice(7, 11) if side == "left_wing" else slice(11, 15)
+    about = turned_about_span(x, side, deg)
+    assert span_move_deg(x, about, side) < 1e-4
+    # turned about the wing's own chord-normal (its z axis) by tilt: the span moves by tilt
+    tilted = x.copy()
+    tilted[sl] = (Rotation.from_quat(x[sl]) * Rotation.from_euler("z", tilt, degrees=True)
+                  ).as_quat()
+    assert span_move_deg(x, tilted, side) == pytest.approx(tilt, abs=1e-4)
+    other = "right_wing" if side == "left_wing" else "left_wing"
+    assert span_move_deg(x, tilted, other) < 1e-4
+
+
+def test_a_turned_fit_that_moves_a_span_further_than_the_limit_is_not_taken(clean):
+    _, _, model = clean
+    correspond, P, fit = _fitted_turned(clean, 3, 50.0)
+    # the fit from the wing turned back moves both spans a little: within 30 deg it is
+    # taken (as in the test above), within a hundredth of a degree it is not
+    for limit, taken in ((30.0, ["right_wing"]), (0.01, [])):
+        x, changed = search_frame(model, fit.x, correspond, P, FilterConfig(),
+                                  SpanSearchConfig(max_span_move_deg=limit), ["right_wing"])
+        assert changed == taken
+        if not taken:
+            np.testing.assert_array_equal(x, fit.x)
+
+
 def test_a_wing_is_turned_further_than_90_deg_only_where_it_is_whole_and_fits_far_better(
         clean):
     rec, truth, model = clean
     k = 5
-    targets = frame_targets(rec, k, search_px=10.0)
-
-    def correspond(z):
-        return register(model, z, rec.cameras, targets)
-
-    P = process_noise(FilterConfig(), 1.0 / rec.fps)
-    start = turned_about_span(truth[k], "right_wing", -110.0)
-    fit = update(model, start, P, correspond, FilterConfig(iterations=10, full_every=1))
+    correspond, P, fit = _fitted_turned(clean, k, -110.0)
     over = turned_about_span(truth[k], "right_wing", 180.0)
 
     def off(x):

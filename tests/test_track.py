@@ -798,19 +798,26 @@ def _fake_result(states, status, residual, views):
         evidence={name: np.full(n, np.nan) for name in EVIDENCE})
 
 
+def _rolled_off(n: int, frames, deg: float):
+    """n states of a backward pass (the body moving and pitching on), and a first pass's:
+    the same, but at ``frames`` its body rolled ``deg`` off."""
+    unit = [0.0, 0.0, 0.0, 1.0]
+    back = np.array([make_state([0.01 * k, 0.0, 0.0], Rotation.from_euler(
+        "xyz", [0.0, 20.0 + k, 5.0], degrees=True).as_quat(), unit, unit) for k in range(n)])
+    fwd = back.copy()
+    for k in frames:
+        r = Rotation.from_quat(back[k, 3:7]) * Rotation.from_euler("x", deg, degrees=True)
+        fwd[k, 3:7] = r.as_quat()
+    return back, fwd
+
+
 def test_the_first_frames_two_views_see_are_taken_whole_from_the_backward_pass():
     from flytrack.track import _start_from_back
 
     n = 12
-    unit = [0.0, 0.0, 0.0, 1.0]
-    back_states = np.array([make_state([0.01 * k, 0.0, 0.0], Rotation.from_euler(
-        "xyz", [0.0, 20.0 + k, 5.0], degrees=True).as_quat(), unit, unit) for k in range(n)])
     # the first pass's first frames rolled 25 deg off the backward pass's (as from clicks),
     # settling at frame 6 (frame 3 agrees, but is flagged); frame 9 rolled off again
-    fwd_states = back_states.copy()
-    for k in (0, 1, 2, 4, 5, 9):
-        r = Rotation.from_quat(back_states[k, 3:7]) * Rotation.from_euler("x", 25, degrees=True)
-        fwd_states[k, 3:7] = r.as_quat()
+    back_states, fwd_states = _rolled_off(n, (0, 1, 2, 4, 5, 9), 25.0)
     fwd_status = ["poor_fit", "ok", "poor_fit", "poor_fit", "poor_fit", "poor_fit"] + ["ok"] * 6
     fwd_status[9] = "poor_fit"
     fwd_res = np.full(n, 1.0)
@@ -840,6 +847,48 @@ def test_the_first_frames_two_views_see_are_taken_whole_from_the_backward_pass()
     # seen by three views throughout: the first pass's frames are all kept
     three = _fake_result(fwd_states, fwd_status, fwd_res, np.full(n, 3))
     assert _start_from_back(three, back, TrackConfig(), 2.5) is three
+
+
+def test_a_run_where_the_passes_bodies_disagree_is_taken_whole_from_the_backward_pass():
+    from flytrack.track import _runs_from_back
+
+    n = 16
+    # the first pass's body rolled 20 deg off over frames 3-6 (a wing lost dragged it),
+    # then again over 10-12; the backward pass agrees with it elsewhere
+    back_states, fwd_states = _rolled_off(n, (3, 4, 5, 6, 10, 11, 12), 20.0)
+    fwd_status = ["ok"] * n
+    back_status = ["ok"] * n
+    for k in (3, 4, 6):  # flagged where it was lost; frame 5 looks right
+        fwd_status[k] = "poor_fit"
+    back_status[4] = "poor_fit"  # the backward pass flagged less, never where the track is ok
+    for k in (10, 11):  # the second run: the backward pass flagged where the track is not
+        fwd_status[k] = "poor_fit"
+    back_status[12] = "poor_fit"
+    ones, views = np.full(n, 1.0), np.full(n, 3)
+    fwd = _fake_result(fwd_states, fwd_status, ones, views)
+    back = _fake_result(back_states, back_status, ones, views)
+    out = _runs_from_back(fwd, back, TrackConfig(), 2.5)
+    for k in (3, 4, 5, 6):  # the whole first run, its ok frame 5 too
+        np.testing.assert_array_equal(out.state[k], back_states[k])
+        assert out.status[k] == back_status[k]
+    for k in [0, 1, 2, 7, 8, 9, 10, 11, 12, 13, 14, 15]:
+        np.testing.assert_array_equal(out.state[k], fwd_states[k])
+        assert out.status[k] == fwd_status[k]
+    # a run at the end of the common frames (no frame after it where the two agree) is
+    # left as it is, and so is a result where the two agree throughout
+    cut = _fake_result(back_states[:6], back_status[:6], ones[:6], views[:6])
+    assert _runs_from_back(fwd, cut, TrackConfig(), 2.5).state[3:6].tolist() == \
+        fwd_states[3:6].tolist()
+    assert _runs_from_back(back, back, TrackConfig(), 2.5) is back
+
+
+def test_the_backward_pass_starts_after_a_run_of_ok_frames_as_long_in_time_at_any_rate():
+    from flytrack.track import _start_run
+
+    cfg = TrackConfig()
+    assert _start_run(cfg, 6000.0) == 8
+    assert _start_run(cfg, 3000.0) == 4
+    assert _start_run(cfg, 500.0) == 3
 
 
 def test_the_wings_chord_profile_is_fitted_to_the_fly_while_tracking(flight_recording):

@@ -18,9 +18,12 @@ turned over, is out of reach of a turn by 60, and a turn by 180 is the turn-over
 wingflip.py resolves), the rest of the pose held to the track's by the process noise of one
 frame. A turned fit replaces the track's pose where its wing's edges fit ``gain`` (a
 fraction) better than the refit's, with at least half as many of them (a wing that hides
-its edges behind the body fits the few it keeps well). The wings so changed are searched
-again from their new pose, up to ``rounds`` searches in all: a wing further off than one
-offset gets there in two.
+its edges behind the body fits the few it keeps well), and neither wing's span has moved
+more than ``max_span_move_deg``: the fit moves the other wing too, which nothing judges (on
+a real flight at 3000 frames/s it moved it 48-82 deg, to another pose), and where it moves
+it little it fits it better (taking the turned wing alone was worse on the take-offs). The
+wings so changed are searched again from their new pose, up to ``rounds`` searches in all:
+a wing further off than one offset gets there in two.
 
 Two views see a wing whose span lies close to the plane through its hinge and their two
 cameras along the same image lines in both: a turn of the span within that plane moves
@@ -65,8 +68,8 @@ from .wingbeat import wingbeat_starts
 from .wingflip import turn_about_span
 
 __all__ = ["SpanSearchConfig", "frame_measures", "judged_again", "part_residual_px",
-           "search_frame", "search_span_rotations", "turned_about_span", "turned_in_plane",
-           "two_view_axis"]
+           "search_frame", "search_span_rotations", "span_move_deg", "turned_about_span",
+           "turned_in_plane", "two_view_axis"]
 
 
 #: a turn about the span further than this (deg) is a far one (SpanSearchConfig.far_gain)
@@ -87,6 +90,11 @@ class SpanSearchConfig:
     far_gain: float = 0.2
     far_max_views_cut: int | None = 1
     iterations: int = 5
+    #: a turned fit where either wing's span has moved further than this (deg) from where
+    #: the track had it is not taken: the search is about the span, and a fit that moved
+    #: a span far settled in another pose, judged by the turned wing's edges alone (None:
+    #: any)
+    max_span_move_deg: float | None = 30.0
     #: processes fitting the frames (each frame's search is independent of the others';
     #: 0 or 1: in the caller's; the results are the same either way)
     workers: int = 2
@@ -130,6 +138,16 @@ def turned_about_span(x: np.ndarray, side: str, deg: float) -> np.ndarray:
     sl = WING_SLICES[side]
     out[sl] = turn_about_span(out[sl], deg)
     return out
+
+
+def span_move_deg(a: np.ndarray, b: np.ndarray, side: str) -> float:
+    """The angle (deg) between one wing's span (its wing frame's y axis, in the body
+    frame) in two states."""
+    from scipy.spatial.transform import Rotation
+
+    sl = WING_SLICES[side]
+    ya, yb = Rotation.from_quat(np.stack([a[sl], b[sl]])).as_matrix()[:, :, 1]
+    return float(np.rad2deg(np.arccos(np.clip(ya @ yb, -1.0, 1.0))))
 
 
 def turned_in_plane(x: np.ndarray, side: str, axis: np.ndarray, deg: float) -> np.ndarray:
@@ -257,6 +275,9 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
             if far and side in too_little:
                 continue
             cand = update(model, x, P, correspond, fit, x_start=turned_about_span(x, side, deg))
+            if (cfg.max_span_move_deg is not None and max(
+                    span_move_deg(x, cand.x, s) for s in WING_SIDES) > cfg.max_span_move_deg):
+                continue  # the fit settled in another pose (of either wing)
             r, m = part_residual_px(model, cand.x, cand.corr, side)
             if m >= 0.5 * n and r < min(best_r, base * (1.0 - (cfg.far_gain if far else cfg.gain))):
                 best, best_r = cand.x, r

@@ -112,7 +112,10 @@ class TrackConfig:
     both_ways: bool = True
     both_ways_body_deg: float = 10.0  # where the two passes' bodies agree this well
     both_ways_body_bl: float = 0.12  # and this close (body lengths)
-    both_ways_start_run: int = 8  # it starts where the last run of this many ok frames ends
+    # it starts where the last run of ok frames this long ends (ms; 8 frames at 6000
+    # frames/s, 4 at 3000: at a lower rate a wingbeat has fewer frames, and fewer in a row
+    # are ok)
+    both_ways_start_ms: float = 1.3
     # and starts again from the track's pose where its frames have been flagged, their
     # body unlike the track's ok one, this many frames in a row (it lost the fly; 0: never)
     both_ways_restart: int = 4
@@ -937,14 +940,15 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, pr
     backwards), the same half-stroke is entered from its other reversal, so the two passes'
     wrong half-strokes seldom coincide, and where they differ the images can choose
     (README). Before that, the track's first frames that only two views see are taken
-    whole from that pass where it fits them better (:func:`_start_from_back`). ``first``, a
+    whole from that pass where it fits them better (:func:`_start_from_back`), and so are
+    the runs where the two passes' bodies part (:func:`_runs_from_back`). ``first``, a
     dict, is given the backward pass's lowest frame -> its state."""
     # from the end of the last run of ok frames long enough to trust (an ok frame or two
     # among flagged ones, where the fly leaves the views, is a poor start)
     runs = finite_runs(np.array([st == "ok" for st in result.status]))
     if not runs:
         return result
-    long = [(a, b) for a, b in runs if b - a >= cfg.both_ways_start_run]
+    long = [(a, b) for a, b in runs if b - a >= _start_run(cfg, result.fps)]
     last = int((long or runs)[-1][1]) - 1
     if last == 0:
         return result
@@ -956,6 +960,7 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, pr
     if first is not None and back.n and back.status[0] not in ("predicted", "lost"):
         first[int(back.frames[0])] = back.state[0].copy()  # its lowest frame (frame order)
     result = _start_from_back(result, back, cfg, length)
+    result = _runs_from_back(result, back, cfg, length)
     row = {int(f): i for i, f in enumerate(back.frames)}
     cands = []
     for i, k in enumerate(result.frames):
@@ -1015,6 +1020,54 @@ def _start_from_back(result: TrackResult, back: TrackResult, cfg: TrackConfig,
         if two and frame_rank(back, j) < frame_rank(result, i):
             rows[int(k)] = (back, j)
             taken += 1
+    return merge_results(result, rows) if taken else result
+
+
+def _start_run(cfg: TrackConfig, fps: float) -> int:
+    """Frames in a row ``ok`` from whose end the backward pass starts."""
+    return max(3, int(round(cfg.both_ways_start_ms * 1e-3 * fps)))
+
+
+def _runs_from_back(result: TrackResult, back: TrackResult, cfg: TrackConfig,
+                    length: float) -> TrackResult:
+    """Each run of frames between two where the track is ``ok`` and the two passes' bodies
+    agree (``_bodies_agree``), with a frame in it where they disagree, taken whole from the
+    backward pass where it has fewer flagged parts over the run (:func:`frame_rank`) than
+    the track, and no more in any frame.
+
+    At a wing lost through a stroke reversal the forward pass's body is dragged with it (on
+    a real flight at 3000 frames/s, roll 10-22 deg off for half a wingbeat), and its wings
+    then cannot be taken one by one from the backward pass, whose body disagrees; entered
+    from the other side, that pass often tracks the same frames well. The run is judged as
+    a whole, as the repair's passes are: frame by frame, the better-looking of two would
+    often be a wrong frame that happens to look right. A pass flagged where the track is
+    not is not taken, however few its flags in all: there, it had lost the fly and the
+    track had not (measured on another flight at that rate). A run at either end of the two
+    passes' common frames (the first frames are ``_start_from_back``'s) is left as it is."""
+    row = {int(f): j for j, f in enumerate(back.frames)}
+    n = result.n
+    both = np.zeros(n, bool)  # both passes fitted the frame
+    agree = np.zeros(n, bool)  # and their bodies agree
+    for i, k in enumerate(result.frames):
+        j = row.get(int(k))
+        if (j is None or result.status[i] in ("predicted", "lost")
+                or back.status[j] in ("predicted", "lost")):
+            continue
+        both[i] = True
+        agree[i] = _bodies_agree(result.state[i], back.state[j], cfg, length)
+    anchor = agree & np.array([st == "ok" for st in result.status], bool)
+    rows = frame_rows(result)
+    taken = False
+    for a, b in finite_runs(~anchor):
+        if (a == 0 or b >= n or not np.all(both[a:b]) or np.all(agree[a:b])
+                or np.any(np.diff(result.frames[a - 1:b + 1]) != 1)):
+            continue  # not between two anchors, or nothing there to choose
+        js = [row[int(k)] for k in result.frames[a:b]]
+        mine = np.array([frame_rank(result, i)[0] for i in range(a, b)])
+        theirs = np.array([frame_rank(back, j)[0] for j in js])
+        if np.all(theirs <= mine) and theirs.sum() < mine.sum():
+            rows.update({int(k): (back, j) for k, j in zip(result.frames[a:b], js, strict=True)})
+            taken = True
     return merge_results(result, rows) if taken else result
 
 
