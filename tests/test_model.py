@@ -18,6 +18,7 @@ from flytrack.model import (
     make_state,
     normalize_state,
     split_state,
+    wing_spans,
 )
 
 from helpers import same_rotation
@@ -154,3 +155,12 @@ def test_normalize_state_gives_unit_quaternions_with_the_same_rotation():
         assert same_rotation(q0 / np.linalg.norm(q0), q1)
     with pytest.raises(InputError, match=r"pose with shape \(\.\.\., 15\)"):
         normalize_state(np.zeros(14))
+
+
+@given(st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(
+    lambda v: np.linalg.norm(v) > 0.1))
+def test_a_wings_span_is_its_rotations_y_axis(v):
+    q = np.asarray(v) / np.linalg.norm(v)
+    span = wing_spans(q[None])[0]
+    np.testing.assert_allclose(span, Rotation.from_quat(q).as_matrix()[:, 1], atol=1e-12)
+    assert np.linalg.norm(span) == pytest.approx(1.0)

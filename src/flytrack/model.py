@@ -33,6 +33,7 @@ __all__ = [
     "PartGeometry",
     "identity_state",
     "split_state",
+    "wing_spans",
     "make_state",
     "normalize_state",
     "align_state",
@@ -104,6 +105,13 @@ def body_turn_deg(a, b) -> float:
     """Angle (deg) between the body rotations of two states (15,)."""
     return float(np.rad2deg((Rotation.from_quat(np.asarray(a, float)[3:7]).inv()
                              * Rotation.from_quat(np.asarray(b, float)[3:7])).magnitude()))
+
+
+def wing_spans(q: np.ndarray) -> np.ndarray:
+    """The span direction (the rotation's y column) of wing quaternions (N, 4), (N, 3)."""
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.ascontiguousarray(np.column_stack(
+        [2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w)]))
 
 
 def wing_turn_deg(a, b) -> float:

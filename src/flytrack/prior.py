@@ -34,7 +34,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from .errors import InputError
 from .kernels import best_window
 from .kinematics import finite_runs
-from .model import align_state, normalize_state
+from .model import align_state, normalize_state, wing_spans
 
 __all__ = ["MotionDatabase", "OwnWingbeats", "constant_velocity", "default_database",
            "read_pose_csv"]
@@ -63,13 +63,6 @@ def constant_velocity(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
     out[3:7] = (r1[0] * (inv0[0] * r1[0])).as_quat()
     out[7:15] = ((r1[1:] * inv0[1:]) * r1[1:]).as_quat().ravel()
     return align_state(normalize_state(out), cur)
-
-
-def _spans(q: np.ndarray) -> np.ndarray:
-    """The span direction (the rotation's y column) of wing quaternions (N, 4), (N, 3)."""
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.ascontiguousarray(np.column_stack(
-        [2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w)]))
 
 
 def _still_wings(h: np.ndarray, min_motion: float) -> bool:
@@ -225,7 +218,7 @@ class MotionDatabase:
     def _features(self, q: np.ndarray) -> np.ndarray:
         """What a wing is matched on: its quaternion, or its span direction (y column)."""
         q = np.ascontiguousarray(q, dtype=float)
-        return q if self.match_on == "quaternion" else _spans(q)
+        return q if self.match_on == "quaternion" else wing_spans(q)
 
     def _match_rows(self, h: np.ndarray, rows) -> tuple[float, float, int]:
         """Eq. 8 over ``rows`` of the scaled copies (all when None), compiled."""
@@ -342,9 +335,9 @@ class OwnWingbeats:
             valid.append(v)
         seq = np.concatenate(copies)
         valid = np.concatenate(valid)
-        j, cost = best_window(_spans(seq[:, 0]), _spans(seq[:, 1]),
-                              _spans(np.ascontiguousarray(recent[:, 7:11])),
-                              _spans(np.ascontiguousarray(recent[:, 11:15])),
+        j, cost = best_window(wing_spans(seq[:, 0]), wing_spans(seq[:, 1]),
+                              wing_spans(np.ascontiguousarray(recent[:, 7:11])),
+                              wing_spans(np.ascontiguousarray(recent[:, 11:15])),
                               np.arange(len(seq)), valid, False)
         if j < 0 or cost / (2 * self.m) > self.max_cost:
             return None

@@ -60,7 +60,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .filter import FilterConfig, mean_residual_px, missed_edges_cost, process_noise, update
-from .model import WING_SIDES, WING_SLICES, FlyModel
+from .model import WING_SIDES, WING_SLICES, FlyModel, wing_spans
 from .quality import seen_too_little, views_cut
 from .recover import mean_iou, part_masks, silhouette_iou
 from .register import GROUP_INDEX, RegisterConfig, register
@@ -143,10 +143,8 @@ def turned_about_span(x: np.ndarray, side: str, deg: float) -> np.ndarray:
 def span_move_deg(a: np.ndarray, b: np.ndarray, side: str) -> float:
     """The angle (deg) between one wing's span (its wing frame's y axis, in the body
     frame) in two states."""
-    from scipy.spatial.transform import Rotation
-
     sl = WING_SLICES[side]
-    ya, yb = Rotation.from_quat(np.stack([a[sl], b[sl]])).as_matrix()[:, :, 1]
+    ya, yb = wing_spans(np.stack([a[sl], b[sl]]))
     return float(np.rad2deg(np.arccos(np.clip(ya @ yb, -1.0, 1.0))))
 
 
