@@ -1093,8 +1093,8 @@ def test_the_clicked_axis_is_measured_on_the_backward_pass_where_it_reached_the_
     rec = load_recording(flight_recording)
     seen, real_both, real_turn = [], T._wings_both_ways, T.clicked_axis_turn
 
-    def both(rec, result, prior, cfg, segs, progress=None, first=None):
-        out = real_both(rec, result, prior, cfg, segs, progress, first)
+    def both(rec, result, prior, cfg, segs, progress=None, first=None, store=None):
+        out = real_both(rec, result, prior, cfg, segs, progress, first, store=store)
         seen.append(dict(first))
         return out
 
@@ -1125,3 +1125,26 @@ def test_in_two_views_a_rival_start_must_fit_clearly_better_than_the_prediction(
     assert _chosen_start(np.array([1.0, 0.90, 0.93]), 2, 0.05) == 1  # 10 % better: taken
     assert _chosen_start(np.array([np.inf, 2.0]), 2, 0.05) == 1  # no fit from the prediction
     assert _chosen_start(np.array([0.8, 1.0]), 2, 0.05) == 0
+
+
+def test_a_run_the_backward_pass_fits_only_a_little_better_is_kept():
+    """A run is taken from the backward pass only where that has at most half the track's
+    flagged parts: where the fly leaves the views both are flagged, and one part fewer
+    is no evidence."""
+    from flytrack.track import _runs_from_back
+
+    n = 12
+    back_states, fwd_states = _rolled_off(n, (3, 4, 5, 6), 20.0)
+    fwd_status, back_status = ["ok"] * n, ["ok"] * n
+    for k in (3, 4, 6):
+        fwd_status[k] = "poor_fit"
+    for k in (3, 4):  # two of the track's three flagged frames
+        back_status[k] = "poor_fit"
+    ones, views = np.full(n, 1.0), np.full(n, 3)
+    fwd = _fake_result(fwd_states, fwd_status, ones, views)
+    assert _runs_from_back(fwd, _fake_result(back_states, back_status, ones, views),
+                           TrackConfig(), 2.5) is fwd
+    back_status[3] = "ok"  # one of three: taken
+    out = _runs_from_back(fwd, _fake_result(back_states, back_status, ones, views),
+                          TrackConfig(), 2.5)
+    np.testing.assert_array_equal(out.state[3:7], back_states[3:7])

@@ -210,6 +210,7 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
         frame_rank,
         frame_rows,
         merge_results,
+        target_store,
         track_recording,
         turn_body_frame,
         with_clicked_axis,
@@ -226,13 +227,16 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
         keys = sorted(anchors)
         states, shape = turn_body_frame(np.array([anchors[k] for k in keys]), shape, axis)
         anchors = dict(zip(keys, states, strict=True))
+    cfg = config or TrackConfig()
+    store = target_store(cfg)  # the forward pass's targets, for the backward ones
     fwd = track_recording(rec, frames=frames, prior=prior, config=config, shape=shape,
-                          anchors=anchors, progress=progress)
+                          anchors=anchors, progress=progress, store=store)
     shape = fwd.shape
     rows = frame_rows(fwd)
     for k, lo in _backward_spans(frames, anchors):
         back = track_recording(rec, frames=range(k, lo - 1, -1), prior=prior, config=config,
-                               shape=shape, anchors={k: anchors[k]}, progress=progress)
+                               shape=shape, anchors={k: anchors[k]}, progress=progress,
+                               store=store)
         for i, f in enumerate(back.frames):
             f = int(f)
             if f == k or f not in rows or frame_rank(back, i) < frame_rank(*rows[f]):
@@ -240,7 +244,6 @@ def track_with_keyframes(rec, frames: range, keyframes: dict[int, Keyframe], *, 
     from .track import with_cut_flagged
     from .wingflip import flip_result
 
-    cfg = config or TrackConfig()
     merged = merge_results(fwd, rows, keyframes=sorted(anchors))
     return with_clicked_axis(with_cut_flagged(flip_result(merged, cfg.flip), cfg.quality), -axis)
 

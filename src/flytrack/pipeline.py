@@ -8,6 +8,12 @@ interpreter lock, and only each frame's small target masks come back. Otherwise 
 inside a daemonic worker, which cannot start one) it is one thread beside the reader
 threads. Either way the targets, their order and the segmenters' history are those of segmenting
 every frame in turn; only the speed differs.
+
+A track passes over frames more than once (backward, the repair, the wings' search about
+the span). A :class:`TargetStore` keeps each frame's compact targets as the first pass over
+it in each direction segmented them, and the later passes take them from there: each frame
+is segmented once each way, instead of again for every pass with another history (the
+frames of a search only, say), and the passes after the first fit the masks it fitted.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from .errors import RecordingError
 from .io import Recording, iter_frames
 from .register import RegisterConfig, finish_targets, raw_targets
 
-__all__ = ["segmented_frames"]
+__all__ = ["TargetStore", "segmented_frames"]
 
 _AHEAD = 4
 _NICE = 10
@@ -83,7 +89,7 @@ def _in_process(rec, frames, segs, rc, read_workers, timing):
                 raise RecordingError(msg[1])
             _, k, raws, seconds = msg
             timing["segment"] += seconds
-            yield k, finish_targets(raws)
+            yield k, raws
     finally:
         proc.kill()
         proc.join()
@@ -94,7 +100,7 @@ def _in_threads(rec, frames, segs, rc, read_workers, timing):
     def segment(imgs):
         raws, seconds = _segment(segs, imgs, rc)
         timing["segment"] += seconds
-        return finish_targets(raws)
+        return raws
 
     with ThreadPoolExecutor(max_workers=1) as pool:
         pending = deque()
@@ -126,21 +132,82 @@ def _can_fork(rec: Recording) -> bool:
     return not multiprocessing.current_process().daemon
 
 
+class TargetStore:
+    """Frames' compact targets (register.raw_targets, one list per frame) as the first pass
+    over them in each direction segmented them, up to ``max_bytes`` of masks in all.
+
+    The segmentation's histogram carries over from frame to frame (segment.Segmenter), so
+    a frame's masks depend on the direction it was reached in: a pass backwards takes the
+    targets a pass backwards made, any other pass those of a pass forwards (served the
+    forward pass's masks, the backward pass made exp102's stroke and angle of attack worse
+    on three of its four runs of seeds 1-2). A frame offered again keeps the targets it
+    has."""
+
+    def __init__(self, max_bytes: float = 512 * 2**20):
+        self.max_bytes = float(max_bytes)
+        self.nbytes = 0
+        self._raws = {True: {}, False: {}}  # forward? -> frame -> raws
+
+    def __len__(self) -> int:
+        return sum(len(d) for d in self._raws.values())
+
+    def holds(self, k, forward: bool = True) -> bool:
+        return int(k) in self._raws[bool(forward)]
+
+    def get(self, k, forward: bool = True):
+        return self._raws[bool(forward)][int(k)]
+
+    def put(self, k, raws, forward: bool = True) -> None:
+        k, kept = int(k), self._raws[bool(forward)]
+        n = sum(r.fg_bits.nbytes + r.body_bits.nbytes for r in raws if r is not None)
+        if k not in kept and self.nbytes + n <= self.max_bytes:
+            kept[k] = raws
+            self.nbytes += n
+
+
 def segmented_frames(rec: Recording, frames, segs, rc: RegisterConfig, *, read_workers: int,
-                     process: bool = True, timing: dict | None = None):
+                     process: bool = True, timing: dict | None = None,
+                     store: TargetStore | None = None):
     """``(k, targets)`` of each frame of ``frames``, segmented by ``segs`` in order.
 
     ``read_workers`` threads decode frames; 0 does everything in the caller's thread, in
     turn. ``process``: segment in a child process where possible (see the module).
-    ``timing["segment"]`` adds up the time spent segmenting.
+    ``timing["segment"]`` adds up the time spent segmenting. ``store``: the frames it holds
+    (for this direction: ``frames`` descending is backwards) are taken from it, the others
+    segmented (in order, by ``segs``) and offered to it.
     """
     timing = timing if timing is not None else {"segment": 0.0}
     timing.setdefault("segment", 0.0)
+    frames = list(frames)
+    forward = len(frames) < 2 or frames[1] > frames[0]
+    held = set() if store is None else {int(k) for k in frames if store.holds(k, forward)}
+    missing = [k for k in frames if int(k) not in held]
+    fresh = (_segmented_raw(rec, missing, segs, rc, read_workers, process, timing)
+             if missing else iter(()))
+    try:
+        for k in frames:
+            if int(k) in held:
+                raws = store.get(k, forward)
+            else:
+                got = next(fresh, None)  # the missing frames, in the same order
+                if got is None:
+                    return
+                k, raws = got
+                if store is not None:
+                    store.put(k, raws, forward)
+            yield k, finish_targets(raws)
+    finally:
+        if missing:
+            fresh.close()
+
+
+def _segmented_raw(rec, frames, segs, rc, read_workers, process, timing):
+    """``(k, raws)`` of each frame of ``frames``: :func:`segmented_frames`' segmentation."""
     if read_workers <= 0:
         for k, imgs in iter_frames(rec, frames, workers=0):
             raws, seconds = _segment(segs, imgs, rc)
             timing["segment"] += seconds
-            yield k, finish_targets(raws)
+            yield k, raws
         return
     if process and _can_fork(rec):
         yield from _in_process(rec, frames, segs, rc, read_workers, timing)

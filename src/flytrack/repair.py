@@ -137,13 +137,14 @@ def _search(rec, frames, model, segs, track_cfg, near=None, near_deg=180.0):
 
 
 def repair_track(rec, result, *, prior=None, config=None, progress=None, segmenters=None,
-                 until: int | None = None):
+                 until: int | None = None, store=None):
     """The result with its flagged runs searched and tracked again (see the module).
 
     Returns the repaired result and the frames where the fly was found again.
     ``segmenters``: the recording's unused segmenters (made here when not given).
     ``until``: the last frame to track, when the result's forward pass stopped before it
-    (``stop_after``): the frames after are tracked here.
+    (``stop_after``): the frames after are tracked here. ``store``: the frames' targets
+    as the track's passes segmented them (pipeline.TargetStore).
     """
     from .init import registration_model
     from .segment import make_segmenters
@@ -186,7 +187,8 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
                     if searches < budget and cfg.stop_after else None)
             tail = spent(track_recording(rec, frames=range(end + 1, last + 1), prior=prior,
                                          config=inner, shape=result.shape, lead=_lead(result),
-                                         stop=stop, progress=progress, segmenters=segs))
+                                         stop=stop, progress=progress, segmenters=segs,
+                                         store=store))
             if not tail.n:
                 break
             result = merge_results(result, {**frame_rows(result), **frame_rows(tail)},
@@ -247,10 +249,11 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
 
         fwd = spent(track_recording(rec, frames=range(a, last + 1), prior=prior,
                                     config=inner, shape=result.shape, initial=xa,
-                                    stop=rejoined, progress=progress, segmenters=segs))
+                                    stop=rejoined, progress=progress, segmenters=segs,
+                                    store=store))
         back = spent(track_recording(rec, frames=range(a, s - 1, -1), prior=prior,
                                      config=inner, shape=result.shape, initial=xa,
-                                     progress=progress, segmenters=segs))
+                                     progress=progress, segmenters=segs, store=store))
         # each pass as a whole, where it has fewer flagged parts than the track it would
         # replace: frame by frame, the best-looking of two would often be a wrong frame
         # that happens to look right

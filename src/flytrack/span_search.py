@@ -287,11 +287,13 @@ def search_frame(model: FlyModel, x: np.ndarray, correspond, P: np.ndarray,
 
 def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
                           register_cfg: RegisterConfig, cfg: SpanSearchConfig,
-                          read_workers: int = 1, process: bool = True, rules=None):
+                          read_workers: int = 1, process: bool = True, rules=None,
+                          store=None):
     """The finished track (track.TrackResult) with each fitted frame's wings searched again
     about their span (see the module); ``result.span_searched`` lists, per wing, the frames
     it changed. With ``rules`` (quality.QualityConfig), the frames it changed are judged
-    again at their new pose (:func:`judged_again`), measured where they were fitted."""
+    again at their new pose (:func:`judged_again`), measured where they were fitted.
+    ``store`` (pipeline.TargetStore): the frames' targets as the track's passes had them."""
     from .init import registration_model
     from .pipeline import segmented_frames
 
@@ -309,7 +311,7 @@ def search_span_rotations(rec, result, segs, *, filter_cfg: FilterConfig,
 
     def segmented(which):
         return segmented_frames(rec, sorted(which), copy.deepcopy(segs), register_cfg,
-                                read_workers=read_workers, process=process)
+                                read_workers=read_workers, process=process, store=store)
 
     # each wing's own edges at the track's poses, and how well the track's wings fit
     fits, planar, two = {}, set(), set()

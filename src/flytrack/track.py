@@ -26,7 +26,7 @@ from .init import pose_from_landmarks, registration_model, triangulate_init_poin
 from .io import Recording
 from .kinematics import finite_runs
 from .model import WING_SIDES, WING_SLICES, FlyModel, FlyShape, body_turn_deg, wing_turn_deg
-from .pipeline import segmented_frames
+from .pipeline import TargetStore, segmented_frames
 from .prior import MotionDatabase, OwnWingbeats, constant_velocity
 from .quality import (
     EVIDENCE,
@@ -93,6 +93,10 @@ class TrackConfig:
     # whether to segment in a child process where possible (pipeline.py)
     read_workers: int = 1
     segment_process: bool = True
+    # each frame's segmentation as the track's first pass over it in each direction made
+    # it, kept (up to this many MB) for the passes after: segmented once each way
+    # (pipeline.TargetStore); 0 segments every pass anew
+    targets_memory_mb: float = 512.0
     # fit the body's width profile and head to the first frame's masks: it makes the
     # silhouettes match better (benchmarks/init.py) but the masks' edges sit a little inside
     # the animal's, and on fast escapes the fitted body tracked worse; off by default
@@ -518,6 +522,11 @@ def _recover_wings(model, upd, x_pred, P_pred, cams, targets, correspond, refine
     return update(model, prior, P, correspond, alone, refine, x_start=start), lost, None
 
 
+def target_store(cfg: TrackConfig) -> TargetStore | None:
+    """A store for one track's targets as ``cfg.targets_memory_mb`` asks (None: none)."""
+    return TargetStore(cfg.targets_memory_mb * 2**20) if cfg.targets_memory_mb > 0 else None
+
+
 def _auto_start(rec: Recording, frames: range, shape: FlyShape | None, cfg: TrackConfig,
                 segs) -> tuple[int, np.ndarray, FlyShape]:
     """The first frame of ``frames`` (tried every ``auto_start_every``) whose pose the
@@ -536,20 +545,20 @@ def _auto_start(rec: Recording, frames: range, shape: FlyShape | None, cfg: Trac
     raise RecordingError(f"{first_error} (tried frames {tries[0]} to {tries[-1]})")
 
 
-def _track_both_ways(rec, frames: range, k0: int, x0, shape, prior, cfg, progress, segs
-                     ) -> TrackResult:
+def _track_both_ways(rec, frames: range, k0: int, x0, shape, prior, cfg, progress, segs,
+                     store) -> TrackResult:
     """``frames`` tracked forward from frame k0 (pose x0) and backward from it to the
     first, as one result (before the repair and the wings' turn-over)."""
     inner = cfg.one_pass()
     fwd = track_recording(rec, frames=range(k0, frames.stop), prior=prior,
                           config=replace(inner, fit_wings=cfg.fit_wings), shape=shape,
-                          initial=x0, progress=progress, segmenters=segs)
+                          initial=x0, progress=progress, segmenters=segs, store=store)
     rows = frame_rows(fwd)
     if fwd.message:  # a corrupt frame: what was tracked so far
         return fwd
     back = track_recording(rec, frames=range(k0, frames.start - 1, -1), prior=prior,
                            config=inner, shape=fwd.shape, initial=x0, progress=progress,
-                           segmenters=segs)
+                           segmenters=segs, store=store)
     rows.update({f: row for f, row in frame_rows(back).items() if f < k0})
     return merge_results(fwd, rows, message=back.message, started_at=int(k0))
 
@@ -559,7 +568,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
                     shape: FlyShape | None = None, initial: np.ndarray | None = None,
                     anchors: dict[int, np.ndarray] | None = None,
                     stop=None, progress=None, segmenters=None,
-                    lead: tuple | None = None) -> TrackResult:
+                    lead: tuple | None = None, store: TargetStore | None = None
+                    ) -> TrackResult:
     """Track a recording; ``initial`` (15,) overrides the init points when given.
 
     ``lead`` (states (h, 15), covariance (15, 15), frames predicted in a row at its end):
@@ -568,6 +578,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
 
     ``segmenters``: unused segmenters of the recording (segment.make_segmenters) to start
     from, copied (their backgrounds not estimated again); made here when not given.
+    ``store``: the frames' targets as a pass of the same track segmented them
+    (pipeline.TargetStore), taken from there and added to; made here when not given.
 
     ``anchors`` (frame -> state): frames whose pose is given (a user's keyframes): the pose
     is kept as given, not fitted, and the filter goes on from it. ``frames`` may run
@@ -582,6 +594,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     forward = getattr(frames, "step", 1) > 0
     rules = tracking_rules(cfg.quality)  # parts cut by the border: flagged in _finish
     pristine = segmenters if segmenters is not None else make_segmenters(rec, cfg.segment)
+    store = store if store is not None else target_store(cfg)
     # the start sought in the masks, unless the pose is given or the pass goes on from
     # frames tracked before (``lead``: the repair's pass after a first pass that stopped)
     if (initial is None and lead is None and not anchors and forward and len(frames) > 1
@@ -589,8 +602,8 @@ def track_recording(rec: Recording, *, frames: range | None = None,
         k0, initial, shape = _auto_start(rec, frames, shape, cfg, pristine)
         if k0 != frames[0]:
             result = _track_both_ways(rec, frames, k0, initial, shape, prior, cfg, progress,
-                                      pristine)
-            return _finish(rec, result, frames, prior, cfg, progress, pristine)
+                                      pristine, store)
+            return _finish(rec, result, frames, prior, cfg, progress, pristine, store)
     if (stop is None and forward and not anchors and cfg.repair.enabled
             and cfg.repair.stop_after):
         # a lost fly is not tracked on: the repair searches for it from there (_finish)
@@ -646,7 +659,7 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     try:
         for k, targets in segmented_frames(rec, frames, segs, cfg.register, timing=timing,
                                            read_workers=cfg.read_workers,
-                                           process=cfg.segment_process):
+                                           process=cfg.segment_process, store=store):
             t1 = time.perf_counter()
             timing["wait"] += t1 - t_wait
             prior_used = False
@@ -818,11 +831,11 @@ def track_recording(rec: Recording, *, frames: range | None = None,
     )
     if anchors:  # keyframes.py turns the wings over once all its passes are in
         return result
-    return _finish(rec, result, frames, prior, cfg, progress, pristine)
+    return _finish(rec, result, frames, prior, cfg, progress, pristine, store)
 
 
-def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress, segs
-            ) -> TrackResult:
+def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress, segs,
+            store=None) -> TrackResult:
     """A forward track's flagged runs repaired (repair.py), its wings' turn-over about
     the span resolved (wingflip.py) and its parts cut by the border flagged."""
     if getattr(frames, "step", 1) < 0:
@@ -832,12 +845,13 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
         from .repair import repair_track
 
         result, found = repair_track(rec, result, prior=prior, config=cfg, progress=progress,
-                                     segmenters=segs, until=frames[-1])
+                                     segmenters=segs, until=frames[-1], store=store)
         result.found_again = found
     back_first = {}  # the backward pass's first frame -> its state (_wings_both_ways)
     if cfg.both_ways and not result.message and result.n > 2:
         t0 = time.perf_counter()
-        result = _wings_both_ways(rec, result, prior, cfg, segs, progress, back_first)
+        result = _wings_both_ways(rec, result, prior, cfg, segs, progress, back_first,
+                                  store=store)
         result.timing["both ways"] = time.perf_counter() - t0
     if not result.message:  # (when it is off, it says no frame was changed)
         t0 = time.perf_counter()
@@ -845,7 +859,7 @@ def _finish(rec, result: TrackResult, frames, prior, cfg: TrackConfig, progress,
                                        register_cfg=cfg.register, cfg=cfg.span_search,
                                        read_workers=cfg.read_workers,
                                        process=cfg.segment_process,
-                                       rules=tracking_rules(cfg.quality))
+                                       rules=tracking_rules(cfg.quality), store=store)
         if cfg.span_search.enabled:
             result.timing["span search"] = time.perf_counter() - t0
     result = with_cut_flagged(flip_result(result, cfg.flip), cfg.quality)
@@ -891,7 +905,7 @@ def _bodies_agree(a: np.ndarray, b: np.ndarray, cfg: TrackConfig, length: float)
 
 
 def _backward_pass(rec, result: TrackResult, last: int, prior, cfg: TrackConfig, segs,
-                   length: float, progress=None) -> TrackResult:
+                   length: float, progress=None, store=None) -> TrackResult:
     """The recording tracked backwards from row ``last`` of the track to its first frame, in
     frame order. Where the pass's frames have been flagged, and their bodies unlike the
     track's ``ok`` ones, for ``both_ways_restart`` frames in a row (it lost the fly, and
@@ -916,7 +930,8 @@ def _backward_pass(rec, result: TrackResult, last: int, prior, cfg: TrackConfig,
         part = track_recording(rec, frames=range(k_start, k_first - 1, -1), prior=rev,
                                config=cfg.one_pass(), shape=result.shape,
                                initial=result.state[start], segmenters=segs,
-                               progress=progress, stop=lost if cfg.both_ways_restart else None)
+                               progress=progress, stop=lost if cfg.both_ways_restart else None,
+                               store=store)
         if not part.n:
             break
         pieces.update(frame_rows(part))
@@ -928,7 +943,7 @@ def _backward_pass(rec, result: TrackResult, last: int, prior, cfg: TrackConfig,
 
 
 def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, progress=None,
-                     first: dict | None = None) -> TrackResult:
+                     first: dict | None = None, store=None) -> TrackResult:
     """Each wing of the track taken, frame by frame, from a second pass that tracks the
     recording backwards from the end of its last run of ``ok`` frames, where that pass's
     frame is ``ok``, its body agrees with the track's and its wing fits the images better
@@ -953,7 +968,7 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, pr
     if last == 0:
         return result
     length = result.shape.head_tip[0] - result.shape.tail[0]
-    back = _backward_pass(rec, result, last, prior, cfg, segs, length, progress)
+    back = _backward_pass(rec, result, last, prior, cfg, segs, length, progress, store)
     # in frame order, its own wings' turn-over resolved (a turned-over wing's silhouettes
     # are the same: the images could not choose between the two)
     back = flip_result(back, cfg.flip)
@@ -982,7 +997,7 @@ def _wings_both_ways(rec, result: TrackResult, prior, cfg: TrackConfig, segs, pr
     by_frame = {k: (i, j, sides) for k, i, j, sides in cands}
     for k, targets in segmented_frames(rec, sorted(by_frame), copy.deepcopy(segs), cfg.register,
                                        read_workers=cfg.read_workers,
-                                       process=cfg.segment_process):
+                                       process=cfg.segment_process, store=store):
         i, j, sides = by_frame[int(k)]
         mine, theirs = (check_wings(part_masks(model, x, cams, targets), targets).overlap
                         for x in (result.state[i], back.state[j]))
@@ -1032,8 +1047,8 @@ def _runs_from_back(result: TrackResult, back: TrackResult, cfg: TrackConfig,
                     length: float) -> TrackResult:
     """Each run of frames between two where the track is ``ok`` and the two passes' bodies
     agree (``_bodies_agree``), with a frame in it where they disagree, taken whole from the
-    backward pass where it has fewer flagged parts over the run (:func:`frame_rank`) than
-    the track, and no more in any frame.
+    backward pass where it has at most half as many flagged parts over the run
+    (:func:`frame_rank`) as the track, and no more in any frame.
 
     At a wing lost through a stroke reversal the forward pass's body is dragged with it (on
     a real flight at 3000 frames/s, roll 10-22 deg off for half a wingbeat), and its wings
@@ -1042,7 +1057,9 @@ def _runs_from_back(result: TrackResult, back: TrackResult, cfg: TrackConfig,
     a whole, as the repair's passes are: frame by frame, the better-looking of two would
     often be a wrong frame that happens to look right. A pass flagged where the track is
     not is not taken, however few its flags in all: there, it had lost the fly and the
-    track had not (measured on another flight at that rate). A run at either end of the two
+    track had not (measured on another flight at that rate). Nor is one that is only a
+    little better: where the fly leaves the views, both passes are flagged and a margin of
+    one flagged part (5 against 4) took a worse run. A run at either end of the two
     passes' common frames (the first frames are ``_start_from_back``'s) is left as it is."""
     row = {int(f): j for j, f in enumerate(back.frames)}
     n = result.n
@@ -1065,7 +1082,7 @@ def _runs_from_back(result: TrackResult, back: TrackResult, cfg: TrackConfig,
         js = [row[int(k)] for k in result.frames[a:b]]
         mine = np.array([frame_rank(result, i)[0] for i in range(a, b)])
         theirs = np.array([frame_rank(back, j)[0] for j in js])
-        if np.all(theirs <= mine) and theirs.sum() < mine.sum():
+        if np.all(theirs <= mine) and mine.sum() > 0 and 2 * theirs.sum() <= mine.sum():
             rows.update({int(k): (back, j) for k, j in zip(result.frames[a:b], js, strict=True)})
             taken = True
     return merge_results(result, rows) if taken else result
