@@ -95,9 +95,9 @@ def test_frames_taken_from_the_store_end_where_a_frame_cannot_be_read(small_reco
 
 @pytest.mark.parametrize("mb", [512.0, 0.0])
 def test_a_track_segments_each_frame_once_each_way_with_a_store(small_recording, monkeypatch, mb):
-    """Forward, backward, the wings both ways and the search about the span: with the
-    store (the default) each frame is segmented once each way (the backward pass's own
-    masks); without it, again for each pass."""
+    """Forward, backward, the wings both ways and the search about the span: with a
+    store each frame is segmented once each way (the backward pass's own masks); without
+    it (the default), again for each pass."""
     from flytrack.track import TrackConfig, track_recording
 
     rec = load_recording(small_recording)

@@ -10,8 +10,9 @@ threads. Either way the targets, their order and the segmenters' history are tho
 every frame in turn; only the speed differs.
 
 A track passes over frames more than once (backward, the repair, the wings' search about
-the span). A :class:`TargetStore` keeps each frame's compact targets as the first pass over
-it in each direction segmented them, and the later passes take them from there: each frame
+the span). A :class:`TargetStore`, where the track asks for one (``targets_memory_mb``),
+keeps each frame's compact targets as the first pass over it in each direction segmented
+them, and the later passes take them from there: each frame
 is segmented once each way, instead of again for every pass with another history (the
 frames of a search only, say), and the passes after the first fit the masks it fitted.
 """

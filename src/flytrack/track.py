@@ -95,8 +95,10 @@ class TrackConfig:
     segment_process: bool = True
     # each frame's segmentation as the track's first pass over it in each direction made
     # it, kept (up to this many MB) for the passes after: segmented once each way
-    # (pipeline.TargetStore); 0 segments every pass anew
-    targets_memory_mb: float = 512.0
+    # (pipeline.TargetStore). 0, the default, segments every pass anew: with 512 the
+    # default take-off tracked 14 % faster, but the real flights at 3000 frames/s lost the
+    # fly far more often (README, "Each frame segmented once each way")
+    targets_memory_mb: float = 0.0
     # fit the body's width profile and head to the first frame's masks: it makes the
     # silhouettes match better (benchmarks/init.py) but the masks' edges sit a little inside
     # the animal's, and on fast escapes the fitted body tracked worse; off by default
