@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from flytrack.camera import Camera, mm_per_px_at
 from flytrack.constraints import _roll_step
-from flytrack.kernels import gate, occluding_points, pluecker_rays, search_edges
+from flytrack.kernels import (fill_slabs, gate, occluding_points, pluecker_rays, search_edges,
+                              slab_hulls)
 from flytrack.model import FlyModel, normalize_state
 from flytrack.register import FrameTargets, _atlas, _Target
 from flytrack.render import bounding_box, fill_parts, fill_projected
@@ -243,6 +244,29 @@ def test_a_groups_parts_drawn_in_one_call_are_each_part_drawn_alone(seed):
         fill_projected(p, each, box, closed_outline=closed)
     assert one.any()
     assert np.array_equal(one, each)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from([0.3, 3.0, 40.0]), st.integers(1, 6))
+def test_compiled_slab_fill_is_opencvs_fill_of_each_hull(seed, spread, n_u):
+    """fill_slabs draws the pixels cv2.fillConvexPoly (LINE_8, sub-pixel) draws of each
+    slab's hull, exactly: rings of any size, partly or wholly off the image, degenerate
+    (a ring of one point, all points on a line)."""
+    rng = np.random.default_rng(seed)
+    h, w = (int(v) for v in rng.integers(3, 60, 2))
+    n_v = int(rng.integers(1, 12))
+    centre = rng.uniform(-20, max(h, w) + 20, 2)
+    rings = centre + spread * rng.normal(size=(n_u + 1, n_v, 2))
+    if rng.random() < 0.2:  # every point on one line
+        rings[..., 1] = centre[1] + 0.37 * (rings[..., 0] - centre[0])
+    fixed = np.round(rings * 16).astype(np.int32)
+    want = np.zeros((h, w), np.uint8)
+    hulls, starts = slab_hulls(fixed)
+    for a, b in zip(starts[:-1], starts[1:], strict=True):
+        cv2.fillConvexPoly(want, hulls[a:b], 255, cv2.LINE_8, 4)
+    got = np.zeros_like(want)
+    fill_slabs(got, fixed, 4)
+    assert np.array_equal(got, want)
 
 
 @settings(max_examples=25, deadline=None)

@@ -17,7 +17,7 @@ from numba import njit
 
 __all__ = ["best_window", "gate", "occluding_points", "occluding_points_blocks",
            "pluecker_rays", "point_ray_residuals", "polygon_spans", "quat_matrices",
-           "roll_symmetry_step", "search_edges", "slab_hulls"]
+           "roll_symmetry_step", "search_edges", "slab_hulls", "fill_slabs"]
 
 
 @njit(cache=True, nogil=True)
@@ -439,6 +439,194 @@ def slab_hulls(rings):
         pos += k
         starts[i + 1] = pos
     return out[:pos], starts
+
+
+#: OpenCV's drawing works in fixed point with this many fractional bits
+_XY_SHIFT = 16
+_XY_ONE = 1 << _XY_SHIFT
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _c_div(a, b):
+    """Integer division truncated toward zero, as C's."""
+    q = abs(a) // abs(b)
+    return q if (a >= 0) == (b > 0) else -q
+
+
+@njit(cache=True, nogil=True)
+def _clip_line(w, h, x1, y1, x2, y2):
+    """OpenCV's clipLine: the segment clipped to the box [0, w-1] x [0, h-1] (int64), and
+    whether any of it is inside."""
+    if w <= 0 or h <= 0:
+        return False, x1, y1, x2, y2
+    right, bottom = w - 1, h - 1
+    c1 = (x1 < 0) + (x1 > right) * 2 + (y1 < 0) * 4 + (y1 > bottom) * 8
+    c2 = (x2 < 0) + (x2 > right) * 2 + (y2 < 0) * 4 + (y2 > bottom) * 8
+    if (c1 & c2) == 0 and (c1 | c2) != 0:
+        if c1 & 12:
+            a = 0 if c1 < 8 else bottom
+            x1 += np.int64(float(a - y1) * (x2 - x1) / (y2 - y1))
+            y1 = a
+            c1 = (x1 < 0) + (x1 > right) * 2
+        if c2 & 12:
+            a = 0 if c2 < 8 else bottom
+            x2 += np.int64(float(a - y2) * (x2 - x1) / (y2 - y1))
+            y2 = a
+            c2 = (x2 < 0) + (x2 > right) * 2
+        if (c1 & c2) == 0 and (c1 | c2) != 0:
+            if c1:
+                a = 0 if c1 == 1 else right
+                y1 += np.int64(float(a - x1) * (y2 - y1) / (x2 - x1))
+                x1 = a
+                c1 = 0
+            if c2:
+                a = 0 if c2 == 1 else right
+                y2 += np.int64(float(a - x2) * (y2 - y1) / (x2 - x1))
+                x2 = a
+                c2 = 0
+    return (c1 | c2) == 0, x1, y1, x2, y2
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _put(img, x, y):
+    if 0 <= x < img.shape[1] and 0 <= y < img.shape[0]:
+        img[y, x] = 255
+
+
+@njit(cache=True, nogil=True)
+def _line_fixed(img, x1, y1, x2, y2):
+    """OpenCV's 8-connected line between two points of ``_XY_SHIFT`` fractional bits."""
+    inside, x1, y1, x2, y2 = _clip_line(np.int64(img.shape[1]) << _XY_SHIFT,
+                                        np.int64(img.shape[0]) << _XY_SHIFT, x1, y1, x2, y2)
+    if not inside:
+        return
+    dx, dy = x2 - x1, y2 - y1
+    if abs(dx) > abs(dy):
+        if dx < 0:
+            x1, x2, y1, y2, dy = x2, x1, y2, y1, -dy
+        ax = abs(dx)
+        y_step = _c_div(dy << _XY_SHIFT, ax | 1)
+        count = (x2 - x1) >> _XY_SHIFT
+    else:
+        if dy < 0:
+            x1, x2, y1, y2, dx = x2, x1, y2, y1, -dx
+        x_step = _c_div(dx << _XY_SHIFT, abs(dy) | 1)
+        count = (y2 - y1) >> _XY_SHIFT
+    half = _XY_ONE >> 1
+    x1 += half
+    y1 += half
+    _put(img, (x2 + half) >> _XY_SHIFT, (y2 + half) >> _XY_SHIFT)
+    if abs(dx) > abs(dy):
+        x = x1 >> _XY_SHIFT
+        while count >= 0:
+            _put(img, x, y1 >> _XY_SHIFT)
+            x += 1
+            y1 += y_step
+            count -= 1
+    else:
+        y = y1 >> _XY_SHIFT
+        while count >= 0:
+            _put(img, x1 >> _XY_SHIFT, y)
+            x1 += x_step
+            y += 1
+            count -= 1
+
+
+@njit(cache=True, nogil=True)
+def _fill_convex(img, v, shift, work):
+    """``cv2.fillConvexPoly(img, v, 255, cv2.LINE_8, shift)`` of the polygon v (n, 2),
+    pixel for pixel: its outline drawn as OpenCV's fixed-point lines, then its scan lines
+    filled between its left and right edges as OpenCV steps them. ``work``: (5, 2) int64
+    scratch."""
+    npts = v.shape[0]
+    if npts == 0:
+        return
+    h, w = img.shape[0], img.shape[1]
+    up = _XY_SHIFT - shift
+    delta = (1 << shift) >> 1
+    half = _XY_ONE >> 1
+    px0, py0 = np.int64(v[npts - 1, 0]) << up, np.int64(v[npts - 1, 1]) << up
+    xmin = xmax = np.int64(v[0, 0])
+    ymin = ymax = np.int64(v[0, 1])
+    imin = 0
+    for i in range(npts):
+        x, y = np.int64(v[i, 0]), np.int64(v[i, 1])
+        if y < ymin:
+            ymin = y
+            imin = i
+        ymax = max(ymax, y)
+        xmax = max(xmax, x)
+        xmin = min(xmin, x)
+        px, py = x << up, y << up
+        _line_fixed(img, px0, py0, px, py)
+        px0, py0 = px, py
+    xmin = (xmin + delta) >> shift
+    xmax = (xmax + delta) >> shift
+    ymin = (ymin + delta) >> shift
+    ymax = (ymax + delta) >> shift
+    if npts < 3 or xmax < 0 or ymax < 0 or xmin >= w or ymin >= h:
+        return
+    ymax = min(ymax, h - 1)
+    # the two edges' vertex, step through the vertices, x and its step per scan line
+    # (fixed point) and the scan line where they end
+    e_idx, e_di, e_x, e_dx, e_ye = work[0], work[1], work[2], work[3], work[4]
+    e_idx[:] = imin
+    e_di[0], e_di[1] = 1, npts - 1
+    e_x[:] = -_XY_ONE
+    e_dx[:] = 0
+    e_ye[:] = ymin
+    edges = npts
+    y = ymin
+    while True:
+        for i in range(2):
+            if y >= e_ye[i]:
+                idx0 = e_idx[i]
+                di = e_di[i]
+                idx = idx0 + di
+                if idx >= npts:
+                    idx -= npts
+                while True:
+                    more = edges > 0
+                    edges -= 1
+                    if not more:
+                        break
+                    ty = (np.int64(v[idx, 1]) + delta) >> shift
+                    if ty > y:
+                        xs = np.int64(v[idx0, 0]) << up
+                        xe = np.int64(v[idx, 0]) << up
+                        e_ye[i] = ty
+                        e_dx[i] = _c_div((xe - xs) * 2 + (ty - y), 2 * (ty - y))
+                        e_x[i] = xs
+                        e_idx[i] = idx
+                        break
+                    idx0 = idx
+                    idx += di
+                    if idx >= npts:
+                        idx -= npts
+        if edges < 0:
+            break
+        if y >= 0:
+            left, right = (1, 0) if e_x[0] > e_x[1] else (0, 1)
+            x1 = (e_x[left] + half) >> _XY_SHIFT
+            x2 = (e_x[right] + half) >> _XY_SHIFT
+            if x2 >= 0 and x1 < w:
+                img[y, max(x1, 0):min(x2, w - 1) + 1] = 255
+        e_x[0] += e_dx[0]
+        e_x[1] += e_dx[1]
+        y += 1
+        if y > ymax:
+            break
+
+
+@njit(cache=True, nogil=True)
+def fill_slabs(img, rings, shift):
+    """Each slab of a tube's projected rings (n_u, n_v, 2), fixed point with ``shift``
+    fractional bits, filled into img (uint8) as ``cv2.fillConvexPoly`` (LINE_8) fills the
+    slab's convex hull (:func:`slab_hulls`): the same pixels, in one call for the tube."""
+    hulls, starts = slab_hulls(rings)
+    work = np.empty((5, 2), np.int64)
+    for k in range(starts.shape[0] - 1):
+        _fill_convex(img, hulls[starts[k]:starts[k + 1]], shift, work)
 
 
 @njit(cache=True, nogil=True)

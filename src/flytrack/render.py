@@ -2,10 +2,11 @@
 
 The body and head are tubes of convex elliptical cross-sections, so each slab between two
 consecutive rings is convex and its image is the convex hull of the two projected rings:
-a part's silhouette is the union of those hulls, filled with ``cv2.fillConvexPoly``. A wing
-is a planar simple polygon, filled with ``cv2.fillPoly``. Coordinates are sub-pixel
-(fixed point, ``shift`` bits) and edges anti-aliased, so the result is a coverage image
-0..255 in which a pixel centre is the point (column, row).
+a part's silhouette is the union of those hulls, filled with ``cv2.fillConvexPoly`` (not
+anti-aliased, by kernels.fill_slabs: the same pixels, a part's hulls in one compiled
+call). A wing is a planar simple polygon, filled with ``cv2.fillPoly``. Coordinates are
+sub-pixel (fixed point, ``shift`` bits) and edges anti-aliased, so the result is a
+coverage image 0..255 in which a pixel centre is the point (column, row).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import cv2
 import numpy as np
 
 from .camera import Camera
-from .kernels import slab_hulls
+from .kernels import fill_slabs, slab_hulls
 
 __all__ = ["bounding_box", "fill_parts", "fill_projected", "render_rings"]
 
@@ -59,9 +60,10 @@ def render_rings(rings_world: np.ndarray, camera: Camera, out: np.ndarray, *,
     averages back (coverage exact to 1/F^2, the widening down to 1/(2F) px): for images that
     must be geometrically right (synthetic ground truth).
     """
-    if np.any(camera.depth(rings_world) <= 0):
+    Xc = camera.to_camera(rings_world)
+    if np.any(Xc[..., 2] <= 0):
         return  # part behind or through the camera: nothing sensible to draw
-    px = camera.project(rings_world)
+    px = camera.project_camera(Xc)
     offset = np.zeros(2) if box is None else np.array(box[:2], dtype=float)
     if supersample > 1:
         f = int(supersample)
@@ -98,6 +100,10 @@ def fill_parts(points_px: np.ndarray, out: np.ndarray, origin, layout) -> None:
 def _fill(out: np.ndarray, fixed: np.ndarray, closed_outline: bool, line: int) -> None:
     if closed_outline:
         cv2.fillPoly(out, [fixed[0]], 255, line, _SHIFT)
+        return
+    if line == cv2.LINE_8 and out.flags.c_contiguous:
+        # the same pixels as the hulls' cv2.fillConvexPoly below, in one compiled call
+        fill_slabs(out, np.ascontiguousarray(fixed), _SHIFT)
         return
     hulls, starts = slab_hulls(np.ascontiguousarray(fixed))
     for a, b in zip(starts[:-1], starts[1:], strict=True):
