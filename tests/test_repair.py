@@ -11,7 +11,8 @@ from flytrack.io import load_recording
 from flytrack.kinematics import wing_angles, wing_quaternion
 from flytrack.prior import read_pose_csv
 from flytrack.quality import PART_STATUS_COLUMNS
-from flytrack.repair import RepairConfig, lost_run_stop, repair_track
+from flytrack.repair import (RepairConfig, _search_starts, lost_run_stop, repair_track,
+                             search_budget)
 from flytrack.track import TrackConfig, merge_results, track_recording
 
 from helpers import model_fly_recording
@@ -99,6 +100,29 @@ def test_a_pass_stopped_where_the_fly_was_lost_is_tracked_to_the_end(flight, los
             repair=RepairConfig(min_span=100, stop_after=stop_after)), until=19)
         assert list(tracked.frames) == list(range(20))
         assert np.all(np.isfinite(tracked.state))
+
+
+def test_a_run_right_after_a_pose_found_is_searched_as_soon_as_it_may_be():
+    # every 12th frame of the run from its first...
+    assert list(_search_starts(33, 55, [], 12)) == [33, 45]
+    assert list(_search_starts(5, 9, [], 12)) == [5]
+    # ...but not within 12 frames after a pose found, and from the first frame after
+    # (a run that begins 6 frames after one: searched at 39 and 51, not only at 45)
+    assert list(_search_starts(33, 55, [27], 12)) == [39, 51]
+    assert list(_search_starts(33, 55, [40], 12)) == [33, 52]
+    assert list(_search_starts(33, 40, [27, 30], 12)) == []
+    assert list(_search_starts(33, 55, [10, 60], 12)) == [33, 45]
+
+
+def test_the_search_budget_is_per_frame_at_6000_and_per_second_below():
+    cfg = RepairConfig()
+    assert search_budget(600, 6000.0, cfg) == 48  # 8 per 100 frames
+    assert search_budget(600, 6000.00006, cfg) == search_budget(600, 5999.9999, cfg) == 48
+    assert search_budget(600, 12000.0, cfg) == 48
+    assert search_budget(100, 6000.0, cfg) == 12  # at least 12
+    # half the frames per second of flight: as many searches as at 6000 frames/s
+    assert search_budget(300, 3000.0, cfg) == 48
+    assert search_budget(123, 3000.0, cfg) == 20
 
 
 def test_lost_run_stop_counts_flagged_frames_in_a_row():

@@ -36,7 +36,7 @@ import numpy as np
 from .errors import RecordingError
 from .model import body_turn_deg, wing_turn_deg
 
-__all__ = ["RepairConfig", "lost_run_stop", "repair_track"]
+__all__ = ["RepairConfig", "lost_run_stop", "repair_track", "search_budget"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +55,9 @@ class RepairConfig:
     max_reach_deg: float = 90.0
     #: searches per 100 frames tracked (at least 12 in all): each costs about half a second
     searches_per_100: float = 8.0
+    #: below this frame rate, as many searches per second of flight as at it (a fly is
+    #: lost about as often per wingbeat, whatever the frames per wingbeat)
+    budget_fps: float = 6000.0
     #: where the earlier track was ok, the new one ends once it agrees for this many frames
     rejoin_frames: int = 3
     rejoin_deg: float = 10.0
@@ -103,6 +106,29 @@ def _flagged_spans(result, min_span: int) -> list[tuple[int, int]]:
                 out.append((int(result.frames[start]), int(result.frames[i - 1])))
             start = None
     return out
+
+
+def search_budget(n_frames: int, fps: float, cfg: RepairConfig) -> int:
+    """How many searches a repair of ``n_frames`` frames at ``fps`` may make:
+    ``searches_per_100`` per 100 frames, at least 12, and below ``budget_fps`` as many per
+    second of flight as at that rate."""
+    slower = cfg.budget_fps / fps if fps < 0.99 * cfg.budget_fps else 1.0
+    return max(12, int(np.ceil(cfg.searches_per_100 * n_frames / 100.0 * slower)))
+
+
+def _search_starts(first: int, last: int, found_at, every: int):
+    """The frames of the flagged run ``first``..``last`` where a search starts: every
+    ``every``-th from its first, but not within ``every`` frames after a pose found
+    (``found_at``), where the next starts as soon as it may (a run that begins right
+    after one is searched there, not only from the next frame of the grid on)."""
+    a = first
+    while a <= last:
+        recent = [f for f in found_at if 0 <= a - f < every]
+        if recent:
+            a = max(recent) + every
+            continue
+        yield a
+        a += every
 
 
 def _search(rec, frames, model, segs, track_cfg, near=None, near_deg=180.0):
@@ -165,8 +191,7 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
     searches = 0
     handled: set[tuple[int, int]] = set()
     # per frame to track, to ``last`` (a first pass stopped where the fly was lost has fewer)
-    budget = max(12, int(np.ceil(cfg.searches_per_100 * (last - int(result.frames[0]) + 1)
-                                 / 100.0)))
+    budget = search_budget(last - int(result.frames[0]) + 1, rec.fps, cfg)
     timing = dict(result.timing)  # the first pass's, and the repair's own added to it
     timing["repair searches"] = 0.0
 
@@ -201,12 +226,11 @@ def repair_track(rec, result, *, prior=None, config=None, progress=None, segment
         before = [i for i, f in enumerate(result.frames) if f < s and result.status[i] == "ok"]
         last_ok = (int(result.frames[before[-1]]), result.state[before[-1]]) if before else None
         anchor = None
-        for a in range(s, e + 1, cfg.search_every):
+        for a in _search_starts(s, e, found_at, cfg.search_every):
             b = a + cfg.pair_gap
             if b > last or searches >= budget:
                 break
-            # not again where a search was made, nor right after a pose found
-            if a in tried or any(0 <= a - f < cfg.search_every for f in found_at):
+            if a in tried:  # not again where a search was made
                 continue
             tried.add(a)
             searches += 2
