@@ -11,8 +11,14 @@ from scipy.spatial.transform import Rotation
 
 from flytrack.camera import Camera, mm_per_px_at
 from flytrack.constraints import _roll_step
-from flytrack.kernels import (fill_slabs, gate, occluding_points, pluecker_rays, search_edges,
-                              slab_hulls)
+from flytrack.kernels import (
+    fill_slabs,
+    gate,
+    occluding_points,
+    pluecker_rays,
+    search_edges,
+    slab_hulls,
+)
 from flytrack.model import FlyModel, normalize_state
 from flytrack.register import FrameTargets, _atlas, _Target
 from flytrack.render import bounding_box, fill_parts, fill_projected

@@ -11,8 +11,7 @@ from flytrack.io import load_recording
 from flytrack.kinematics import wing_angles, wing_quaternion
 from flytrack.prior import read_pose_csv
 from flytrack.quality import PART_STATUS_COLUMNS
-from flytrack.repair import (RepairConfig, _search_starts, lost_run_stop, repair_track,
-                             search_budget)
+from flytrack.repair import RepairConfig, _search_starts, lost_run_stop, repair_track, search_budget
 from flytrack.track import TrackConfig, merge_results, track_recording
 
 from helpers import model_fly_recording

@@ -15,9 +15,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["best_window", "gate", "occluding_points", "occluding_points_blocks",
+__all__ = ["best_window", "fill_slabs", "gate", "occluding_points", "occluding_points_blocks",
            "pluecker_rays", "point_ray_residuals", "polygon_spans", "quat_matrices",
-           "roll_symmetry_step", "search_edges", "slab_hulls", "fill_slabs"]
+           "roll_symmetry_step", "search_edges", "slab_hulls"]
 
 
 @njit(cache=True, nogil=True)
