@@ -109,8 +109,11 @@ def test_a_run_right_after_a_pose_found_is_searched_as_soon_as_it_may_be():
     # (a run that begins 6 frames after one: searched at 39 and 51, not only at 45)
     assert list(_search_starts(33, 55, [27], 12)) == [39, 51]
     assert list(_search_starts(33, 55, [40], 12)) == [33, 52]
-    assert list(_search_starts(33, 40, [27, 30], 12)) == []
     assert list(_search_starts(33, 55, [10, 60], 12)) == [33, 45]
+    # a run that ends within them is searched once, at its first frame (the pass from the
+    # pose found was flagged there)
+    assert list(_search_starts(33, 40, [27, 30], 12)) == [33]
+    assert list(_search_starts(42, 48, [41], 12)) == [42]
 
 
 def test_the_search_budget_is_per_frame_at_6000_and_per_second_below():

@@ -4,10 +4,11 @@ Tracking is offline, so a failure need not be carried to the end of the recordin
 the forward pass, each run of at least ``min_span`` flagged frames (quality.py) is searched
 for the fly from its masks alone (the automatic initialization, with the track's own shape)
 every ``search_every`` frames, not within that many after a pose found (a run that begins
-sooner is searched from the first frame after), within a budget of searches per frame
-(per second of flight below ``budget_fps``: search_budget). One frame's masks do not
-decide the body: a pose rolled over by 90 deg, or turned end for end, can explain the
-silhouettes about as well (a small fly's head and tail look alike). So the search tries
+sooner is searched from the first frame after, and one that ends sooner at its first),
+within a budget of searches per frame (per second of flight below ``budget_fps``:
+search_budget). One frame's masks do not decide the body: a pose rolled over by 90 deg,
+or turned end for end, can explain the silhouettes about as well (a small fly's head and
+tail look alike). So the search tries
 only bodies within reach of the last ``ok`` frame before the run (the tracker's
 body-rate bound over the time between, plus ``reach_margin_deg``, at most
 ``max_reach_deg``), and a pose found is taken only when it is judged ``ok`` and another
@@ -123,15 +124,20 @@ def _search_starts(first: int, last: int, found_at, every: int):
     """The frames of the flagged run ``first``..``last`` where a search starts: every
     ``every``-th from its first, but not within ``every`` frames after a pose found
     (``found_at``), where the next starts as soon as it may (a run that begins right
-    after one is searched there, not only from the next frame of the grid on)."""
-    a = first
+    after one is searched there, not only from the next frame of the grid on). A run
+    that lies whole within those frames is searched once, at its first: the pass from
+    the pose found was flagged there, so a search is what is left to find the fly."""
+    a, searched = first, False
     while a <= last:
         recent = [f for f in found_at if 0 <= a - f < every]
         if recent:
             a = max(recent) + every
             continue
+        searched = True
         yield a
         a += every
+    if not searched:
+        yield first
 
 
 def _search(rec, frames, model, segs, track_cfg, near=None, near_deg=180.0):
