@@ -10,7 +10,7 @@ from scipy.ndimage import map_coordinates
 from scipy.spatial.transform import Rotation
 
 from flytrack.camera import Camera, mm_per_px_at
-from flytrack.constraints import _roll_step
+from flytrack.constraints import _roll_step, project, roll_symmetry
 from flytrack.kernels import (
     fill_slabs,
     gate,
@@ -175,6 +175,27 @@ def test_the_compiled_roll_step_is_the_appendix_as_written(seed, max_roll):
     want = _reference_roll_step(P, model, 0.2, max_roll)
     np.testing.assert_allclose(got, want, atol=1e-9)
 
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 3), st.sampled_from([None, 0.03]),
+       st.sampled_from([0.05, 1.0]))
+def test_the_projection_in_one_call_is_its_steps_one_after_the_other(seed, passes, max_roll,
+                                                                      spread):
+    """w1, then w2 (w1 again and each pass in turn), of states whose quaternions are not
+    unit: the compiled call that does them all gives the same bits as the steps."""
+    model = FlyModel()
+    rng = np.random.default_rng(seed)
+    P = spread * rng.normal(size=(int(rng.integers(1, 31)), 15))
+    P[:, 3:] += np.tile([0.0, 0.0, 0.0, 1.0], 3)
+    steps = normalize_state(normalize_state(P))
+    for _ in range(passes):
+        steps = _roll_step(steps, model, 0.2, max_roll)
+    got = project(P, model, passes=passes, max_roll=max_roll)
+    assert np.array_equal(got, steps)
+    assert np.array_equal(project(P[0], model, passes=passes, max_roll=max_roll), steps[0])
+    assert np.array_equal(roll_symmetry(normalize_state(P), model, passes=passes,
+                                        max_roll=max_roll), steps)
 
 def _ellipse_points(cx, cy, a, b, n):
     t = np.linspace(0, 2 * np.pi, n, endpoint=False)

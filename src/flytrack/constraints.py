@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from .kernels import roll_symmetry_step
-from .model import FlyModel, normalize_state, rotation_matrices
+from .model import FlyModel, check_state, normalize_state, rotation_matrices
 
 __all__ = ["project", "roll_symmetry", "roll_asymmetry"]
 
@@ -65,12 +65,7 @@ def roll_symmetry(p, model: FlyModel, *, min_projection: float = 0.2,
     the paper, so that one frame's wrong wing fit cannot turn the body over (the symmetry
     is then reached over a few frames).
     """
-    p = np.asarray(p, dtype=float)
-    single = p.ndim == 1
-    P = normalize_state(np.atleast_2d(p))
-    for _ in range(passes):
-        P = _roll_step(P, model, min_projection, max_roll)
-    return P[0] if single else P
+    return _roll_passes(p, model, passes, 1, min_projection, max_roll)
 
 
 def _wing_moments(model: FlyModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -97,16 +92,25 @@ def _roll_step(P: np.ndarray, model: FlyModel, min_projection: float,
     point X (wing frame, about its hinge) is wanted at ``Y = A X + t``, ``A = Rx^T Rw``,
     ``t = Rx^T T_bw - T_bw``, and the best rotation about the hinge (Horn's quaternion)
     needs only ``sum X Y^T = C A^T + s t^T``. Compiled (flytrack.kernels)."""
+    return _roll_passes(P, model, 1, 0, min_projection, max_roll)
+
+
+def _roll_passes(p, model: FlyModel, passes: int, normalize: int, min_projection: float,
+                 max_roll: float | None) -> np.ndarray:
+    """``passes`` passes of w2 on a state or states, their quaternions first put to unit
+    length ``normalize`` times (w1), in one compiled call."""
+    p = check_state(p)
     hinges, moments, sums = _wing_moments(model)
-    return roll_symmetry_step(np.ascontiguousarray(P, dtype=float), hinges, moments, sums,
-                              float(min_projection), -1.0 if max_roll is None else float(max_roll))
+    out = roll_symmetry_step(np.ascontiguousarray(np.atleast_2d(p)), hinges, moments, sums,
+                             float(min_projection), -1.0 if max_roll is None else float(max_roll),
+                             int(passes), int(normalize))
+    return out[0] if p.ndim == 1 else out
 
 
 def project(p, model: FlyModel, *, roll: bool = True, passes: int = 2,
             max_roll: float | None = None, min_projection: float = 0.2) -> np.ndarray:
     """The complete projection ``w = w2(w1(p))`` (``roll=False``: w1 only)."""
-    q = normalize_state(p)
     if not roll:
-        return q
-    return roll_symmetry(q, model, passes=passes, max_roll=max_roll,
-                         min_projection=min_projection)
+        return normalize_state(p)
+    # w1 twice, as w1 then w2 (which begins with w1) do it
+    return _roll_passes(p, model, passes, 2, min_projection, max_roll)

@@ -217,10 +217,9 @@ def search_edges(image, origin, size, rel, normal, channel, search, step):
 
 
 @njit(cache=True, nogil=True)
-def _quat_matrix(q):
-    """Rotation matrix of a unit scalar-last quaternion (Eq. 4)."""
+def _quat_matrix_to(q, R):
+    """R (3, 3) set to the rotation matrix of a unit scalar-last quaternion (Eq. 4)."""
     x, y, z, w = q[0], q[1], q[2], q[3]
-    R = np.empty((3, 3))
     R[0, 0] = 1 - 2 * (y * y + z * z)
     R[0, 1] = 2 * (x * y - z * w)
     R[0, 2] = 2 * (x * z + y * w)
@@ -230,15 +229,24 @@ def _quat_matrix(q):
     R[2, 0] = 2 * (x * z - y * w)
     R[2, 1] = 2 * (y * z + x * w)
     R[2, 2] = 1 - 2 * (x * x + y * y)
+
+
+@njit(cache=True, nogil=True)
+def _quat_matrix(q):
+    """Rotation matrix of a unit scalar-last quaternion (Eq. 4)."""
+    R = np.empty((3, 3))
+    _quat_matrix_to(q, R)
     return R
 
 
 @njit(cache=True, nogil=True)
-def _top_eigenvector(N):
-    """Unit eigenvector of the largest eigenvalue of a symmetric 4 x 4 matrix (cyclic
-    Jacobi rotations)."""
-    A = N.copy()
-    V = np.eye(4)
+def _top_eigenvector_to(N, A, V, v):
+    """v (4,) set to the unit eigenvector of the largest eigenvalue of a symmetric 4 x 4
+    matrix N (cyclic Jacobi rotations; A and V: 4 x 4 work arrays)."""
+    A[:] = N
+    V[:] = 0.0
+    for i in range(4):
+        V[i, i] = 1.0
     for _ in range(30):
         off = 0.0
         for p in range(3):
@@ -270,8 +278,12 @@ def _top_eigenvector(N):
     for i in range(1, 4):
         if A[i, i] > A[best, best]:
             best = i
-    v = V[:, best].copy()
-    return v / np.sqrt(np.sum(v * v))
+    size = 0.0
+    for k in range(4):
+        size += V[k, best] * V[k, best]
+    size = np.sqrt(size)
+    for k in range(4):
+        v[k] = V[k, best] / size
 
 
 @njit(cache=True, nogil=True)
@@ -283,9 +295,12 @@ def _normalize_quats(x):
 
 
 @njit(cache=True, nogil=True)
-def roll_symmetry_step(P, hinges, moments, sums, min_projection, max_roll):
-    """One pass of the roll-symmetry projection w2 (Appendix, Eqs. A1-A6) of states
-    (S, 15) with unit quaternions; see :func:`flytrack.constraints.roll_symmetry`.
+def roll_symmetry_step(P, hinges, moments, sums, min_projection, max_roll, passes=1,
+                       normalize=0):
+    """``passes`` passes of the roll-symmetry projection w2 (Appendix, Eqs. A1-A6) of
+    states (S, 15), each state's quaternions first put to unit length ``normalize`` times
+    (w1; each time as numpy's ``q / |q|``, so that the result is that of the steps done
+    one after the other); see :func:`flytrack.constraints.roll_symmetry`.
 
     Per wing (0 left, 1 right): ``hinges[i]`` its hinge T_bw, ``moments[i]`` and
     ``sums[i]`` the moments C = sum X X^T and s = sum X of its outline points. The wing
@@ -293,61 +308,67 @@ def roll_symmetry_step(P, hinges, moments, sums, min_projection, max_roll):
     ``H = C A^T + s t^T`` (A = Rx^T Rw, t = Rx^T T_bw - T_bw). ``max_roll`` < 0: unbounded.
     """
     out = P.copy()
+    before = np.empty(P.shape[1])
+    RwL, RwR, RxT = np.empty((3, 3)), np.empty((3, 3)), np.zeros((3, 3))
+    RxT[0, 0] = 1.0
+    N, work_a, work_v, v = np.empty((4, 4)), np.empty((4, 4)), np.empty((4, 4)), np.empty(4)
     for r in range(P.shape[0]):
         x = out[r]
-        RwL = _quat_matrix(x[7:11])
-        RwR = _quat_matrix(x[11:15])
-        # A1-A3: the wings' angles in the transverse plane, the roll that makes them mirror
-        aL = np.arctan2(RwL[2, 1], RwL[1, 1])
-        aR = np.arctan2(-RwR[2, 1], -RwR[1, 1])
-        strength = min(np.hypot(RwL[1, 1], RwL[2, 1]), np.hypot(RwR[1, 1], RwR[2, 1]))
-        d = (aL + aR - np.pi) / 2.0
-        rho = d - np.pi * np.floor((d + np.pi / 2.0) / np.pi)
-        if strength < min_projection:
-            rho = 0.0
-        if max_roll >= 0.0:
-            rho = min(max(rho, -max_roll), max_roll)
-        # A4-A5: qb' = qb qx(rho)
-        sx, cw = np.sin(rho / 2.0), np.cos(rho / 2.0)
-        bx, by, bz, bw = x[3], x[4], x[5], x[6]
-        x[3] = bw * sx + bx * cw
-        x[4] = by * cw + bz * sx
-        x[5] = bz * cw - by * sx
-        x[6] = bw * cw - bx * sx
-        c, s = np.cos(rho), np.sin(rho)
-        RxT = np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
-        # A6, each wing
-        for i in range(2):
-            Rw = RwL if i == 0 else RwR
-            A = RxT @ Rw
-            h = hinges[i]
-            t = RxT @ h - h
-            H = moments[i] @ A.T
-            for a in range(3):
-                for b in range(3):
-                    H[a, b] += sums[i, a] * t[b]
-            N = np.empty((4, 4))
-            N[0, 0] = H[0, 0] + H[1, 1] + H[2, 2]
-            N[1, 1] = H[0, 0] - H[1, 1] - H[2, 2]
-            N[2, 2] = -H[0, 0] + H[1, 1] - H[2, 2]
-            N[3, 3] = -H[0, 0] - H[1, 1] + H[2, 2]
-            N[0, 1] = N[1, 0] = H[1, 2] - H[2, 1]
-            N[0, 2] = N[2, 0] = H[2, 0] - H[0, 2]
-            N[0, 3] = N[3, 0] = H[0, 1] - H[1, 0]
-            N[1, 2] = N[2, 1] = H[0, 1] + H[1, 0]
-            N[1, 3] = N[3, 1] = H[2, 0] + H[0, 2]
-            N[2, 3] = N[3, 2] = H[1, 2] + H[2, 1]
-            v = _top_eigenvector(N)  # (w, x, y, z)
-            o = 7 + 4 * i
-            x[o], x[o + 1], x[o + 2], x[o + 3] = v[1], v[2], v[3], v[0]
-        _normalize_quats(x)
-        for o in (3, 7, 11):  # each quaternion on its input's side
-            dot = 0.0
-            for k in range(4):
-                dot += x[o + k] * P[r, o + k]
-            if dot < 0:
+        for _ in range(normalize):
+            _normalize_quats(x)
+        for _ in range(passes):
+            before[:] = x
+            _quat_matrix_to(x[7:11], RwL)
+            _quat_matrix_to(x[11:15], RwR)
+            # A1-A3: the wings' angles in the transverse plane, the roll that makes them mirror
+            aL = np.arctan2(RwL[2, 1], RwL[1, 1])
+            aR = np.arctan2(-RwR[2, 1], -RwR[1, 1])
+            strength = min(np.hypot(RwL[1, 1], RwL[2, 1]), np.hypot(RwR[1, 1], RwR[2, 1]))
+            d = (aL + aR - np.pi) / 2.0
+            rho = d - np.pi * np.floor((d + np.pi / 2.0) / np.pi)
+            if strength < min_projection:
+                rho = 0.0
+            if max_roll >= 0.0:
+                rho = min(max(rho, -max_roll), max_roll)
+            # A4-A5: qb' = qb qx(rho)
+            sx, cw = np.sin(rho / 2.0), np.cos(rho / 2.0)
+            bx, by, bz, bw = x[3], x[4], x[5], x[6]
+            x[3] = bw * sx + bx * cw
+            x[4] = by * cw + bz * sx
+            x[5] = bz * cw - by * sx
+            x[6] = bw * cw - bx * sx
+            c, s = np.cos(rho), np.sin(rho)
+            RxT[1, 1], RxT[1, 2], RxT[2, 1], RxT[2, 2] = c, s, -s, c
+            # A6, each wing
+            for i in range(2):
+                A = RxT @ (RwL if i == 0 else RwR)
+                h = hinges[i]
+                t = RxT @ h - h
+                H = moments[i] @ A.T
+                for a in range(3):
+                    for b in range(3):
+                        H[a, b] += sums[i, a] * t[b]
+                N[0, 0] = H[0, 0] + H[1, 1] + H[2, 2]
+                N[1, 1] = H[0, 0] - H[1, 1] - H[2, 2]
+                N[2, 2] = -H[0, 0] + H[1, 1] - H[2, 2]
+                N[3, 3] = -H[0, 0] - H[1, 1] + H[2, 2]
+                N[0, 1] = N[1, 0] = H[1, 2] - H[2, 1]
+                N[0, 2] = N[2, 0] = H[2, 0] - H[0, 2]
+                N[0, 3] = N[3, 0] = H[0, 1] - H[1, 0]
+                N[1, 2] = N[2, 1] = H[0, 1] + H[1, 0]
+                N[1, 3] = N[3, 1] = H[2, 0] + H[0, 2]
+                N[2, 3] = N[3, 2] = H[1, 2] + H[2, 1]
+                _top_eigenvector_to(N, work_a, work_v, v)  # (w, x, y, z)
+                o = 7 + 4 * i
+                x[o], x[o + 1], x[o + 2], x[o + 3] = v[1], v[2], v[3], v[0]
+            _normalize_quats(x)
+            for o in (3, 7, 11):  # each quaternion on its pass's input's side
+                dot = 0.0
                 for k in range(4):
-                    x[o + k] = -x[o + k]
+                    dot += x[o + k] * before[o + k]
+                if dot < 0:
+                    for k in range(4):
+                        x[o + k] = -x[o + k]
     return out
 
 
