@@ -176,7 +176,6 @@ def test_the_compiled_roll_step_is_the_appendix_as_written(seed, max_roll):
     np.testing.assert_allclose(got, want, atol=1e-9)
 
 
-
 @settings(max_examples=30, deadline=None)
 @given(st.integers(0, 10_000), st.integers(1, 3), st.sampled_from([None, 0.03]),
        st.sampled_from([0.05, 1.0]))

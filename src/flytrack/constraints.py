@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kernels import roll_symmetry_step
+from .kernels import roll_symmetry_passes
 from .model import FlyModel, check_state, normalize_state, rotation_matrices
 
 __all__ = ["project", "roll_symmetry", "roll_asymmetry"]
@@ -101,9 +101,9 @@ def _roll_passes(p, model: FlyModel, passes: int, normalize: int, min_projection
     length ``normalize`` times (w1), in one compiled call."""
     p = check_state(p)
     hinges, moments, sums = _wing_moments(model)
-    out = roll_symmetry_step(np.ascontiguousarray(np.atleast_2d(p)), hinges, moments, sums,
-                             float(min_projection), -1.0 if max_roll is None else float(max_roll),
-                             int(passes), int(normalize))
+    bound = -1.0 if max_roll is None else float(max_roll)
+    out = roll_symmetry_passes(np.ascontiguousarray(np.atleast_2d(p)), hinges, moments, sums,
+                               float(min_projection), bound, int(passes), int(normalize))
     return out[0] if p.ndim == 1 else out
 
 

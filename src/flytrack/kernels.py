@@ -17,7 +17,7 @@ from numba import njit
 
 __all__ = ["best_window", "fill_slabs", "gate", "occluding_points", "occluding_points_blocks",
            "pluecker_rays", "point_ray_residuals", "polygon_spans", "quat_matrices",
-           "roll_symmetry_step", "search_edges", "slab_hulls"]
+           "roll_symmetry_passes", "search_edges", "slab_hulls"]
 
 
 @njit(cache=True, nogil=True)
@@ -295,8 +295,8 @@ def _normalize_quats(x):
 
 
 @njit(cache=True, nogil=True)
-def roll_symmetry_step(P, hinges, moments, sums, min_projection, max_roll, passes=1,
-                       normalize=0):
+def roll_symmetry_passes(P, hinges, moments, sums, min_projection, max_roll, passes=1,
+                         normalize=0):
     """``passes`` passes of the roll-symmetry projection w2 (Appendix, Eqs. A1-A6) of
     states (S, 15), each state's quaternions first put to unit length ``normalize`` times
     (w1; each time as numpy's ``q / |q|``, so that the result is that of the steps done

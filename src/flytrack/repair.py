@@ -8,14 +8,13 @@ sooner is searched from the first frame after, and one that ends sooner at its f
 within a budget of searches per frame (per second of flight below ``budget_fps``:
 search_budget). One frame's masks do not decide the body: a pose rolled over by 90 deg,
 or turned end for end, can explain the silhouettes about as well (a small fly's head and
-tail look alike). So the search tries
-only bodies within reach of the last ``ok`` frame before the run (the tracker's
-body-rate bound over the time between, plus ``reach_margin_deg``, at most
-``max_reach_deg``), and a pose found is taken only when it is judged ``ok`` and another
-search ``pair_gap`` frames later finds a body within ``agree_deg`` of it (or, close to the
-last ``ok`` frame, where the reach is at most ``alone_reach_deg``, finds none). (A third
-search where the two disagree was tried: it took wrong poses more often than it found
-right ones, README.)
+tail look alike). So the search tries only bodies within reach of the last ``ok`` frame
+before the run (the tracker's body-rate bound over the time between, plus
+``reach_margin_deg``, at most ``max_reach_deg``), and a pose found is taken only when it
+is judged ``ok`` and another search ``pair_gap`` frames later finds a body within
+``agree_deg`` of it (or, close to the last ``ok`` frame, where the reach is at most
+``alone_reach_deg``, finds none). (A third search where the two disagree was tried: it
+took wrong poses more often than it found right ones, README.)
 
 From a pose taken, the fly is tracked forward (until it meets the earlier track again,
 agreeing, where that was ``ok``, or is lost again) and backward over the flagged run. Each
